@@ -1,0 +1,244 @@
+"""The ECU's controller: the replanning schedule around the motion planner, and the follower.
+
+Pure with respect to time: every call gets the simulation time (integer nanoseconds) and the
+vehicle sample; the only clock read is the planner's measurement of its own solve time.
+
+Schedule (EQUATIONS.md section 2, "Solving and replanning"):
+- the obstacle is detected at the first sample with an obstacle known (the paper: s = 0, t = 0);
+- for the first 2 m: straight-line maximum braking; the first plan, for start s0 + 2, is solved
+  from a start state predicted with maximum straight-line braking;
+- while the car drives the 2 m before a plan's start ss, that plan is solved from a start state
+  predicted with (8) and the active plan's inputs; it becomes active when the car reaches ss;
+- ``synchronous`` (lockstep and the in-process runner): the solve happens at the trigger and the
+  plan is used at ss whatever its measured time; a solve longer than the budget (the time to
+  drive 2 m) is reported as missed. Otherwise (real time) the solve runs on a worker thread
+  (CasADi releases the GIL in IPOPT) and a plan not ready at ss is missed: the previous plan
+  stays in use, as in the paper;
+- a plan that fails leaves the previous one in use; past the end of every plan, braking;
+- near standstill (predicted start speed below ``handover_speed_mps``) the problem cannot be
+  solved meaningfully: hand over to straight-line braking for good.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
+from .follower import FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step
+from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan,
+                      predict_start_state)
+
+log = logging.getLogger(__name__)
+
+# IPOPT statuses accepted when the final iterate is also feasible to this tolerance: with the
+# objective's scale (w ~ 1e3 per node, c_mu 1e10) IPOPT's default tol 1e-8 sometimes ends on
+# "search direction becomes too small" at an iterate that is converged for every practical use.
+_NEAR_CONVERGED = {"Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level"}
+_FEASIBILITY_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """How the ECU plans and follows."""
+
+    planner: PlannerParams = PlannerParams()
+    """Table 3."""
+    follower: FollowerParams = FollowerParams()
+    """Table 4."""
+    solver: SolverSettings = SolverSettings()
+    """NLP back end."""
+    synchronous: bool = True
+    """Solve at the trigger in the caller's thread (deterministic); False: worker thread."""
+    predictive_obstacle: bool = False
+    """Move the observed obstacle edge to where it will be when the car gets there (off: the
+    paper uses the observed position at planning time)."""
+    handover_speed_mps: float = 3.0
+    """Below this predicted start speed, stop planning and brake straight (near standstill)."""
+
+
+@dataclass
+class PlanRecord:
+    """What is reported of every plan."""
+
+    plan_id: int
+    start_s_m: float
+    triggered_s_m: float
+    triggered_time_s: float
+    solve_ms: float
+    iterations: int
+    status: str
+    success: bool
+    mu: float
+    objective: float
+    budget_ms: float
+    missed: bool
+    used: bool = False
+
+
+@dataclass
+class _Pending:
+    start_s_m: float
+    triggered_s_m: float
+    triggered_time_s: float
+    budget_s: float
+    plan: Plan | None = None
+    future: concurrent.futures.Future | None = None
+
+
+def plan_is_usable(plan: Plan) -> bool:
+    """A converged plan, or one whose solver stalled at an iterate feasible to 1e-6."""
+    if plan.success:
+        return True
+    return plan.status in _NEAR_CONVERGED and plan.max_violation <= _FEASIBILITY_TOL
+
+
+class Controller:
+    """Planner schedule plus follower. ``step`` is called on every state sample."""
+
+    def __init__(self, settings: ControllerSettings = ControllerSettings(),
+                 planner: MotionPlanner | None = None) -> None:
+        self.settings = settings
+        self.planner = planner or MotionPlanner(settings.planner, settings.solver)
+        self.follower_state = FollowerState()
+        self.road: RoadKnowledge | None = None
+        self.obstacle: ObstacleKnowledge | None = None
+        self.active: Plan | None = None
+        self.first_plan: Plan | None = None
+        self.plans: list[Plan] = []
+        self.records: list[PlanRecord] = []
+        self._pending: _Pending | None = None
+        self._next_trigger_s: float | None = None
+        self._last_solved: Plan | None = None
+        self._handed_over = False
+        self._executor = (None if settings.synchronous else
+                          concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="planner"))
+        self.last_output: FollowerOutput | None = None
+        self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+    # -- knowledge -----------------------------------------------------------------------------
+    def set_road(self, road: RoadKnowledge) -> None:
+        self.road = road
+
+    def set_obstacle(self, obstacle: ObstacleKnowledge | None) -> None:
+        self.obstacle = obstacle
+
+    @property
+    def handed_over(self) -> bool:
+        return self._handed_over
+
+    # -- planning ------------------------------------------------------------------------------
+    def _solve(self, start_s: float, start_state: np.ndarray, time_s: float,
+               previous: Plan | None) -> Plan:
+        planner = self.planner
+        nodes = planner.node_positions(start_s)
+        node_times = None
+        if self.settings.predictive_obstacle:
+            speed = math.sqrt(max(start_state[2], 1.0))
+            node_times = time_s + (nodes - nodes[0]) / speed + self.settings.planner.replan_distance_m / speed
+        kappa, emin, emax = drivable_bounds(self.road, self.obstacle, nodes, time_s, node_times,
+                                            self.settings.predictive_obstacle)
+        return planner.solve(start_s, start_state, kappa, emin, emax, previous=previous)
+
+    def _trigger(self, s: float, state_now: np.ndarray, time_s: float, speed: float) -> None:
+        p = self.settings.planner
+        start_s = self._next_trigger_s + p.replan_distance_m
+        reference_plan = self.active if self.active is not None else braking_plan(s, speed, p)
+        start_state = predict_start_state(p, reference_plan, self.road.kappa_at, s, state_now,
+                                          start_s)
+        start_speed = math.sqrt(max(start_state[2], 0.0))
+        if start_speed < self.settings.handover_speed_mps:
+            log.info("predicted start speed %.2f m/s < %.2f m/s at s=%.1f: handing over to "
+                     "straight-line braking", start_speed, self.settings.handover_speed_mps,
+                     start_s)
+            self._handed_over = True
+            self.active = braking_plan(s, speed, p, status="handover_braking")
+            return
+        budget = p.replan_distance_m / max(speed, 0.1)
+        pending = _Pending(start_s, s, time_s, budget)
+        previous = self._last_solved
+        if self._executor is None:
+            pending.plan = self._solve(start_s, start_state, time_s, previous)
+        else:
+            pending.future = self._executor.submit(self._solve, start_s, start_state, time_s,
+                                                   previous)
+        self._pending = pending
+        self._next_trigger_s = start_s
+
+    def _record(self, pending: _Pending, plan: Plan | None, missed: bool, used: bool) -> None:
+        budget_ms = pending.budget_s * 1e3
+        if plan is None:
+            self.records.append(PlanRecord(-1, pending.start_s_m, pending.triggered_s_m,
+                                           pending.triggered_time_s, math.nan, -1, "late",
+                                           False, math.nan, math.nan, budget_ms, True, False))
+            return
+        self.records.append(PlanRecord(
+            plan.plan_id, plan.start_s_m, pending.triggered_s_m, pending.triggered_time_s,
+            plan.solve_s * 1e3, plan.iterations, plan.status, plan_is_usable(plan),
+            plan.mu, plan.objective, budget_ms, missed, used))
+
+    def _activate(self, s: float) -> None:
+        pending = self._pending
+        if pending is None or s < pending.start_s_m:
+            return
+        self._pending = None
+        plan = pending.plan
+        if plan is None and pending.future is not None:
+            if not pending.future.done():
+                # late: keep the previous plan; the late plan still warm-starts the next one
+                pending.future.add_done_callback(self._late_done)
+                self._record(pending, None, missed=True, used=False)
+                return
+            plan = pending.future.result()
+        usable = plan_is_usable(plan)
+        missed = plan.solve_s > pending.budget_s
+        self._last_solved = plan if usable else self._last_solved
+        if usable:
+            self.active = plan
+            if self.first_plan is None:
+                self.first_plan = plan
+            self.plans.append(plan)
+        self._record(pending, plan, missed=missed, used=usable)
+
+    def _late_done(self, future: concurrent.futures.Future) -> None:
+        try:
+            plan = future.result()
+        except Exception:  # noqa: BLE001 - a failed late plan is only logged
+            log.exception("late plan failed")
+            return
+        if plan_is_usable(plan):
+            self._last_solved = plan
+
+    # -- the 1 kHz step ------------------------------------------------------------------------
+    def step(self, time_ns: int, s: float, e: float, meas: Measurement, dt_s: float
+             ) -> FollowerOutput:
+        time_s = time_ns * 1e-9
+        speed = math.hypot(meas.vx, meas.vy)
+        p = self.settings.planner
+        if self.road is not None and self.obstacle is not None and not self._handed_over:
+            if self._next_trigger_s is None:
+                self._next_trigger_s = s  # detection: the first 2 m are straight-line braking
+                self.active = braking_plan(s, speed, p, plan_id=0)
+            self._activate(s)
+            if self._pending is None and s >= self._next_trigger_s and not self._handed_over:
+                sigma = meas.dpsi + math.atan2(meas.vy, max(meas.vx, 0.1))
+                self._trigger(s, np.array([e, sigma, speed**2]), time_s, speed)
+        plan = self.active
+        if plan is None or s > plan.end_s_m:
+            plan = braking_plan(s, speed, p, status="braking")
+            if self.active is not None:
+                self.active = plan
+        av, a_perp, sigma_ref = plan.reference_at(s)
+        self.last_reference = (av, a_perp, sigma_ref)
+        out = follower_step(self.settings.follower, self.follower_state, meas, av, a_perp,
+                            sigma_ref, dt_s)
+        self.last_output = out
+        return out

@@ -1,0 +1,362 @@
+"""The receding-horizon motion planner (EQUATIONS.md section 2, the paper's Section 3).
+
+The particle model (8) in road-aligned coordinates with distance s as the independent variable,
+state x = [e, sigma, w] (w = v^2), input u = [av, a_perp]; the NLP (12) with forward Euler over
+N = 50 intervals of a 30 m horizon, multiple shooting, margin penalties (10) and the friction
+slack mu (11). ``cmu (mu - mu_hat)^2`` is counted once, outside the sum over i (EQUATIONS.md
+allows either reading; the other only scales the weight by N + 1).
+
+The solver is built once (``MotionPlanner.__init__``) as a parametric CasADi ``nlpsol``:
+parameters are the start state x_s and curvature/emin/emax at the N + 1 nodes; e's drivable
+bounds, the fixed start state and the simple bounds (av <= 0, w >= w_min, sigma limits) go in
+lbx/ubx, which change per call without rebuilding anything.
+
+Pure maths: no clock is read except to *measure* the solve time, which is reported, never used
+to decide anything here (the node loop decides what a late plan means).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+N_X = 3  # e, sigma, w
+N_U = 2  # av, a_perp
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Motion planner parameters (the paper's Table 3)."""
+
+    mu_hat: float = 1.07
+    """Nominal friction coefficient of the plan (90 % of the lumped longitudinal friction)."""
+    k: float = 1.25
+    """Friction-ellipse ratio between longitudinal and lateral friction."""
+    kd_per_m: float = 1.71e-4
+    """Drag per unit mass KD / m."""
+    horizon_m: float = 30.0
+    """Planning horizon sf - ss."""
+    e_margin_m: float = 0.5
+    """Margin of the soft constraints (10)."""
+    w_min_m2ps2: float = 1.0
+    """Lower bound of w = v^2."""
+    sigma_min_rad: float = -math.pi / 2 + 0.1
+    """Lower bound of the velocity angle sigma to the path."""
+    sigma_max_rad: float = math.pi / 2 - 0.1
+    """Upper bound of sigma."""
+    c_e: float = 1e4
+    """Weight of the margin penalties."""
+    c_mu: float = 1e10
+    """Weight of the friction slack (mu - mu_hat)^2."""
+    n_intervals: int = 50
+    """Number of forward-Euler intervals N."""
+    gravity_mps2: float = 9.81
+    """g."""
+    replan_distance_m: float = 2.0
+    """A new plan every this many metres; also the lead distance of the start-state prediction."""
+
+    @property
+    def ds_m(self) -> float:
+        return self.horizon_m / self.n_intervals
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Which NLP back end solves (12), and how."""
+
+    backend: str = "ipopt"
+    """``ipopt``: plain IPOPT with its defaults (the paper's baseline, MUMPS instead of MA57);
+    ``ipopt-tuned``: IPOPT with tol 1e-6, adaptive barrier strategy and warm-start multipliers."""
+    max_iter: int = 300
+    """Iteration limit."""
+    warm_start: bool = True
+    """Start from the previous plan's primal solution (and its multipliers where the back end
+    uses them) instead of the initialisation (13)."""
+
+
+def particle_rhs(params: PlannerParams, x, u, kappa):
+    """d[e, sigma, w]/ds and dt/ds of the particle model (7)-(8); works on casadi and floats."""
+    e, sigma, w = x[0], x[1], x[2]
+    av, a_perp = u[0], u[1]
+    cos_s = ca.cos(sigma) if not isinstance(sigma, float) else math.cos(sigma)
+    tan_s = ca.tan(sigma) if not isinstance(sigma, float) else math.tan(sigma)
+    f = 1 - kappa * e
+    de = f * tan_s
+    dsigma = f * a_perp / (w * cos_s) - kappa
+    dw = 2 * f * (av - params.kd_per_m * w) / cos_s
+    return de, dsigma, dw
+
+
+@dataclass
+class Plan:
+    """One solved plan over [start_s, start_s + horizon]."""
+
+    plan_id: int
+    start_s_m: float
+    s_nodes: np.ndarray
+    """Distances of the N + 1 nodes."""
+    e: np.ndarray
+    sigma: np.ndarray
+    w: np.ndarray
+    av: np.ndarray
+    """Longitudinal acceleration per interval (N values, piecewise constant)."""
+    a_perp: np.ndarray
+    """Lateral acceleration per interval (N values)."""
+    mu: float
+    objective: float
+    status: str
+    success: bool
+    iterations: int
+    solve_s: float
+    """Measured wall time of the solve (reported, never used to decide inside the maths)."""
+    max_violation: float = 0.0
+    """Largest violation of any constraint or bound at the returned iterate."""
+    start_state: np.ndarray = field(default_factory=lambda: np.zeros(N_X))
+    emin: np.ndarray | None = None
+    emax: np.ndarray | None = None
+    # kept for warm starts
+    primal: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+
+    @property
+    def end_s_m(self) -> float:
+        return float(self.s_nodes[-1])
+
+    def interval_index(self, s_m: float) -> int:
+        ds = self.s_nodes[1] - self.s_nodes[0]
+        return int(min(max((s_m - self.start_s_m) // ds, 0), len(self.av) - 1))
+
+    def reference_at(self, s_m: float) -> tuple[float, float, float]:
+        """(av, a_perp, sigma) at ``s_m``: inputs piecewise constant, sigma interpolated."""
+        i = self.interval_index(s_m)
+        sigma = float(np.interp(s_m, self.s_nodes, self.sigma))
+        return float(self.av[i]), float(self.a_perp[i]), sigma
+
+    def time_nodes(self) -> np.ndarray:
+        """Time to reach each node from the start, by (7) with the planned states."""
+        ds = self.s_nodes[1] - self.s_nodes[0]
+        v = np.sqrt(np.maximum(self.w, 1e-6))
+        dt = ds * (1 - 0 * self.e[:-1]) / (v[:-1] * np.cos(self.sigma[:-1]))
+        return np.concatenate([[0.0], np.cumsum(dt)])
+
+
+def braking_plan(start_s_m: float, speed_mps: float, params: PlannerParams, plan_id: int = 0,
+                 status: str = "braking") -> Plan:
+    """Straight-line maximum braking along the path: av = -mu_hat g, a_perp = 0, sigma = 0."""
+    n = params.n_intervals
+    s_nodes = start_s_m + params.ds_m * np.arange(n + 1)
+    decel = params.mu_hat * params.gravity_mps2
+    w = np.maximum(speed_mps**2 - 2 * decel * (s_nodes - start_s_m), 0.0)
+    return Plan(plan_id=plan_id, start_s_m=start_s_m, s_nodes=s_nodes, e=np.zeros(n + 1),
+                sigma=np.zeros(n + 1), w=w, av=np.full(n, -decel), a_perp=np.zeros(n),
+                mu=params.mu_hat, objective=float("nan"), status=status, success=True,
+                iterations=0, solve_s=0.0)
+
+
+def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: float,
+                        state_now: np.ndarray, s_target: float, step_m: float = 0.1
+                        ) -> np.ndarray:
+    """Integrate (8) from the current [e, sigma, w] at ``s_now`` to ``s_target`` with the
+    inputs of ``plan`` (forward Euler in small steps)."""
+    x = np.array(state_now, dtype=float)
+    s = s_now
+    while s < s_target - 1e-9:
+        ds = min(step_m, s_target - s)
+        av, a_perp, _ = plan.reference_at(s)
+        de, dsig, dw = particle_rhs(params, (float(x[0]), float(x[1]), float(max(x[2], 1e-3))),
+                                    (av, a_perp), kappa_of_s(s))
+        x = x + ds * np.array([de, dsig, dw])
+        x[2] = max(x[2], 0.0)
+        s += ds
+    return x
+
+
+class MotionPlanner:
+    """The NLP (12), built once; ``solve`` returns a ``Plan``."""
+
+    def __init__(self, params: PlannerParams = PlannerParams(),
+                 settings: SolverSettings = SolverSettings()) -> None:
+        self.params = params
+        self.settings = settings
+        self._build()
+        self._next_id = 1
+
+    # -- construction -------------------------------------------------------------------------
+    def _build(self) -> None:
+        p = self.params
+        n = p.n_intervals
+        ds = p.ds_m
+        g = p.gravity_mps2
+        xs = [ca.SX.sym(f"x{i}", N_X) for i in range(n + 1)]
+        us = [ca.SX.sym(f"u{i}", N_U) for i in range(n)]
+        mu = ca.SX.sym("mu")
+        par_x0 = ca.SX.sym("x_start", N_X)  # only used by the (redundant) bounds, kept for clarity
+        par_kappa = ca.SX.sym("kappa", n + 1)
+        par_emin = ca.SX.sym("emin", n + 1)
+        par_emax = ca.SX.sym("emax", n + 1)
+
+        objective = 0
+        for i in range(n + 1):
+            e_i, w_i = xs[i][0], xs[i][2]
+            p_left = ca.fmax(e_i - par_emax[i] + p.e_margin_m, 0)              # (10a)
+            p_right = ca.fmax(par_emin[i] - e_i + p.e_margin_m, 0)             # (10b)
+            objective += w_i + p.c_e * p_left**2 + p.c_e * p_right**2
+        objective += p.c_mu * (mu - p.mu_hat) ** 2
+
+        constraints, lbg, ubg = [], [], []
+        for i in range(n):
+            de, dsig, dw = particle_rhs(p, xs[i], us[i], par_kappa[i])
+            constraints.append(xs[i + 1] - xs[i] - ds * ca.vertcat(de, dsig, dw))   # (12b)
+            lbg += [0.0] * N_X
+            ubg += [0.0] * N_X
+            av, a_perp = us[i][0], us[i][1]
+            root = ca.sqrt(ca.fmax((mu * g) ** 2 - (p.k * a_perp) ** 2, 1e-9))
+            constraints.append(ca.vertcat(
+                av - root,                 # (12d) <= 0
+                av + root,                 # (12e) >= 0
+                av + mu * g,               # (12f) >= 0
+                p.k * a_perp - mu * g,     # (12f) <= 0
+                p.k * a_perp + mu * g,     # (12f) >= 0
+            ))
+            lbg += [-ca.inf, 0.0, 0.0, -ca.inf, 0.0]
+            ubg += [0.0, ca.inf, ca.inf, 0.0, ca.inf]
+
+        # stage-wise layout [x0, u0, x1, u1, ..., xN, mu]
+        blocks = []
+        for i in range(n):
+            blocks += [xs[i], us[i]]
+        blocks += [xs[n], mu]
+        z = ca.vertcat(*blocks)
+        params_vec = ca.vertcat(par_x0, par_kappa, par_emin, par_emax)
+        nlp = {"x": z, "f": objective, "g": ca.vertcat(*constraints), "p": params_vec}
+        self._nz = z.numel()
+        self._lbg = np.array(lbg)
+        self._ubg = np.array(ubg)
+        self.objective_function = ca.Function("objective", [z, params_vec], [objective])
+        self.solver = ca.nlpsol("motion_planner", "ipopt", nlp, self._solver_options())
+        # indices into z
+        stride = N_X + N_U
+        self._ix = np.array([[i * stride + j for j in range(N_X)] for i in range(n + 1)])
+        self._iu = np.array([[i * stride + N_X + j for j in range(N_U)] for i in range(n)])
+        self._imu = self._nz - 1
+
+    def _solver_options(self) -> dict:
+        st = self.settings
+        ipopt = {"print_level": 0, "max_iter": st.max_iter, "sb": "yes",
+                 "linear_solver": "mumps"}
+        if st.backend == "ipopt-tuned":
+            ipopt.update({"tol": 1e-6, "mu_strategy": "adaptive"})
+            if st.warm_start:
+                ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
+                              "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
+        elif st.backend != "ipopt":
+            raise ValueError(f"unknown planner backend {st.backend!r}: expected 'ipopt' or "
+                             f"'ipopt-tuned'")
+        return {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
+
+    # -- one plan ------------------------------------------------------------------------------
+    def node_positions(self, start_s_m: float) -> np.ndarray:
+        return start_s_m + self.params.ds_m * np.arange(self.params.n_intervals + 1)
+
+    def initial_guess(self, start_state: np.ndarray, emin: np.ndarray, emax: np.ndarray
+                      ) -> np.ndarray:
+        """Initialisation (13): w_i = v_s^2, e_i mid-way between the bounds, the rest 0."""
+        z = np.zeros(self._nz)
+        z[self._ix[:, 0]] = 0.5 * (emin + emax)
+        z[self._ix[:, 2]] = max(start_state[2], self.params.w_min_m2ps2)
+        z[self._ix[0]] = start_state
+        z[self._imu] = self.params.mu_hat
+        return z
+
+    def _shifted(self, previous: Plan, start_s_m: float, vector: np.ndarray) -> np.ndarray:
+        """A previous solution (primal or multipliers of z) moved onto the new node grid."""
+        old_s = previous.s_nodes
+        new_s = self.node_positions(start_s_m)
+        out = np.array(vector, dtype=float)
+        for j in range(N_X):
+            out[self._ix[:, j]] = np.interp(new_s, old_s, vector[self._ix[:, j]])
+        mid_old = old_s[:-1]
+        mid_new = new_s[:-1]
+        for j in range(N_U):
+            out[self._iu[:, j]] = np.interp(mid_new, mid_old, vector[self._iu[:, j]])
+        return out
+
+    def _shifted_g(self, previous: Plan, start_s_m: float) -> np.ndarray:
+        n = self.params.n_intervals
+        per = N_X + 5
+        lam = previous.lam_g.reshape(n, per)
+        old_mid = previous.s_nodes[:-1]
+        new_mid = self.node_positions(start_s_m)[:-1]
+        out = np.empty_like(lam)
+        for j in range(per):
+            out[:, j] = np.interp(new_mid, old_mid, lam[:, j])
+        return out.ravel()
+
+    def solve(self, start_s_m: float, start_state: np.ndarray, kappa: np.ndarray,
+              emin: np.ndarray, emax: np.ndarray, previous: Plan | None = None) -> Plan:
+        """Solve (12) from ``start_state`` = [e, sigma, w] at ``start_s_m``; ``kappa``, ``emin``,
+        ``emax`` at the N + 1 nodes. Warm-started from ``previous`` when given and allowed."""
+        p = self.params
+        n = p.n_intervals
+        start_state = np.asarray(start_state, dtype=float).copy()
+        start_state[2] = max(start_state[2], p.w_min_m2ps2)
+        lbx = np.full(self._nz, -np.inf)
+        ubx = np.full(self._nz, np.inf)
+        lbx[self._ix[:, 0]] = emin                                              # (12c)
+        ubx[self._ix[:, 0]] = emax
+        lbx[self._ix[:, 1]] = p.sigma_min_rad                                   # (12g)
+        ubx[self._ix[:, 1]] = p.sigma_max_rad
+        lbx[self._ix[:, 2]] = p.w_min_m2ps2
+        ubx[self._iu[:, 0]] = 0.0                                               # (12f) av <= 0
+        lbx[self._imu] = 0.0
+        lbx[self._ix[0]] = start_state                                          # (12b) x_0 = x_s
+        ubx[self._ix[0]] = start_state
+        # the start node is fixed: its e may lie outside [emin, emax] only if the car already is
+        lbx[self._ix[0, 0]] = ubx[self._ix[0, 0]] = start_state[0]
+
+        args = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg,
+                "p": np.concatenate([start_state, kappa, emin, emax])}
+        warm = previous is not None and previous.primal is not None and self.settings.warm_start
+        if warm:
+            x0 = self._shifted(previous, start_s_m, previous.primal)
+            x0[self._ix[0]] = start_state
+            args["x0"] = np.clip(x0, lbx, ubx)
+            if previous.lam_x is not None:
+                args["lam_x0"] = self._shifted(previous, start_s_m, previous.lam_x)
+                args["lam_g0"] = self._shifted_g(previous, start_s_m)
+        else:
+            args["x0"] = self.initial_guess(start_state, emin, emax)
+
+        t0 = time.perf_counter()
+        sol = self.solver(**args)
+        solve_s = time.perf_counter() - t0
+        stats = self.solver.stats()
+        z = np.asarray(sol["x"]).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        g = np.asarray(sol["g"]).ravel()
+        violation = max(float(np.max(np.maximum(self._lbg - g, 0.0), initial=0.0)),
+                        float(np.max(np.maximum(g - self._ubg, 0.0), initial=0.0)),
+                        float(np.max(np.maximum(lbx - z, 0.0), initial=0.0)),
+                        float(np.max(np.maximum(z - ubx, 0.0), initial=0.0)))
+        success = bool(stats.get("success", False))
+        plan = Plan(
+            plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
+            e=z[self._ix[:, 0]], sigma=z[self._ix[:, 1]], w=z[self._ix[:, 2]],
+            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]], mu=float(z[self._imu]),
+            objective=float(sol["f"]), status=status, success=success,
+            iterations=int(stats.get("iter_count", -1)), solve_s=solve_s,
+            max_violation=violation,
+            start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax), primal=z,
+            lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel())
+        self._next_id += 1
+        log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f", plan.plan_id, start_s_m,
+                  status, solve_s * 1e3, plan.iterations, plan.mu)
+        return plan

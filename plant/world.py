@@ -1,0 +1,129 @@
+"""The plant's world: the vehicle model, the scenario and the judge, advanced one tick at a time.
+
+Used by the in-process closed loop and by the plant node. Time is the tick index (1 ms a tick
+by default); nothing here reads a clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .judge import Judge
+from .model import IDX, N_INPUTS, OUT, PlantModel, initial_state
+from .scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+TICK_NS = 1_000_000
+"""The plant's fixed tick for the outside world: 1 ms."""
+
+MAX_BRAKE_TORQUE_NM = 6000.0
+"""Brake torques are clipped to [-MAX_BRAKE_TORQUE_NM, 0] (the actuator's range)."""
+MAX_STEER_RATE_RADPS = 10.0
+"""Steering rate is clipped to +-MAX_STEER_RATE_RADPS (the actuator's range)."""
+
+
+@dataclass(frozen=True)
+class VehicleSample:
+    """What the plant sends each tick (the vehicle variables of Table 1 plus accelerations)."""
+
+    tick: int
+    s: float
+    e: float
+    dpsi: float
+    vx: float
+    vy: float
+    r: float
+    delta: float
+    vx_dot: float
+    vy_dot: float
+    omega: tuple[float, float, float, float]
+    alpha: tuple[float, float, float, float]
+    fz: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class ObstacleObservation:
+    """What the plant's perception reports of the obstacle at one tick."""
+
+    measured_tick: int
+    from_s_m: float
+    to_s_m: float
+    edge_m: float
+    speed_mps: float
+
+
+class World:
+    """The vehicle in its scenario. ``advance(command)`` integrates one tick."""
+
+    def __init__(self, scenario: Scenario, model: PlantModel | None = None,
+                 tick_ns: int = TICK_NS) -> None:
+        self.scenario = scenario
+        self.model = model or PlantModel()
+        self.tick_ns = tick_ns
+        self.dt_s = tick_ns * 1e-9
+        self.tick = 0
+        self.x = initial_state(scenario.initial_speed_mps, self.model.params)
+        self.u = np.zeros(N_INPUTS)
+        self.y = self.model.outputs(self.x, self.u, scenario.kappa_at(0.0))
+        self.judge = Judge(scenario)
+        self.judge.observe(0.0, self.x[IDX["s"]], self.x[IDX["e"]], self.x[IDX["vx"]],
+                           self.x[IDX["vy"]])
+        self.end_reason: str | None = None
+
+    @property
+    def time_s(self) -> float:
+        return self.tick * self.dt_s
+
+    @property
+    def speed_mps(self) -> float:
+        return math.hypot(self.x[IDX["vx"]], self.x[IDX["vy"]])
+
+    def sample(self) -> VehicleSample:
+        x, y = self.x, self.y
+        return VehicleSample(
+            tick=self.tick, s=float(x[0]), e=float(x[1]), dpsi=float(x[2]), vx=float(x[3]),
+            vy=float(x[4]), r=float(x[5]), delta=float(x[6]),
+            vx_dot=float(y[OUT["vx_dot"]]), vy_dot=float(y[OUT["vy_dot"]]),
+            omega=tuple(float(v) for v in x[7:11]), alpha=tuple(float(v) for v in x[11:15]),
+            fz=tuple(float(v) for v in y[0:4]))
+
+    def observe_obstacle(self) -> ObstacleObservation | None:
+        obstacle = self.scenario.obstacle
+        if obstacle is None:
+            return None
+        return ObstacleObservation(self.tick, obstacle.from_s_m, obstacle.to_s_m,
+                                   obstacle.edge_at(self.time_s), obstacle.speed_mps)
+
+    def apply(self, steer_rate_radps: float, brake_torque_nm) -> None:
+        """Set the held actuator command (zero-order hold until the next one)."""
+        self.u[0] = max(-MAX_STEER_RATE_RADPS, min(MAX_STEER_RATE_RADPS, steer_rate_radps))
+        for i in range(4):
+            self.u[1 + i] = max(-MAX_BRAKE_TORQUE_NM, min(0.0, float(brake_torque_nm[i])))
+
+    def advance(self) -> None:
+        """Integrate one tick under the held command and judge the new state."""
+        s = float(self.x[IDX["s"]])
+        self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s)
+        self.tick += 1
+        if not np.all(np.isfinite(self.x)):
+            raise FloatingPointError(f"plant state became non-finite at tick {self.tick}: "
+                                     f"{self.x.tolist()}")
+        self.judge.observe(self.time_s, self.x[IDX["s"]], self.x[IDX["e"]], self.x[IDX["vx"]],
+                           self.x[IDX["vy"]])
+
+    def finished(self, until_s_m: float | None = None) -> bool:
+        s = float(self.x[IDX["s"]])
+        if until_s_m is not None and s >= until_s_m:
+            self.end_reason = f"until_s {until_s_m} m reached"
+        elif s >= self.scenario.end_s_m:
+            self.end_reason = f"end_s {self.scenario.end_s_m} m reached"
+        elif self.speed_mps < self.scenario.stop_speed_mps:
+            self.end_reason = f"nearly stopped (< {self.scenario.stop_speed_mps} m/s)"
+        else:
+            return False
+        return True
