@@ -17,7 +17,9 @@ class Judge:
     - ``min_obstacle_clearance_m``: min of e - emin(s, t) over the obstacle span (negative: a
       collision). Without an obstacle: min of e - emin over the whole run (the right road edge).
     - ``max_abs_e_m``, ``off_road`` (e outside [-w, w] anywhere outside the span), ``collision``,
-      ``final_speed_kmh``, ``max_body_slip_deg`` (body slip atan2(vy, vx)).
+      ``final_speed_kmh``, ``max_body_slip_deg`` (body slip atan2(vy, vx), counted while the
+      car is faster than ``body_slip_min_speed_mps``: near standstill the angle of a tiny velocity
+      vector says nothing about stability).
     """
 
     scenario: Scenario
@@ -31,6 +33,7 @@ class Judge:
     collision: bool = False
     off_road: bool = False
     samples: int = 0
+    body_slip_min_speed_mps: float = 5.0
     _previous: tuple[float, float] | None = None  # (s, speed) of the previous tick
 
     def observe(self, time_s: float, s_m: float, e_m: float, vx_mps: float, vy_mps: float) -> None:
@@ -57,7 +60,7 @@ class Judge:
             self.off_road = True
         self.min_road_clearance_m = min(self.min_road_clearance_m, e_m - emin, emax - e_m)
         self.max_abs_e_m = max(self.max_abs_e_m, abs(e_m))
-        if vx_mps > 0.1:
+        if speed > self.body_slip_min_speed_mps:
             self.max_body_slip_deg = max(self.max_body_slip_deg,
                                          abs(math.degrees(math.atan2(vy_mps, vx_mps))))
         self.final_speed_kmh = 3.6 * speed

@@ -1,0 +1,76 @@
+"""The controller against the plant in one process: the paper's four scenarios (regression suite)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bus_tools.closed_loop import run_closed_loop
+from plant.scenario import BUILTIN_SCENARIOS, Scenario
+
+PAPER_KMH = {"right": 61.0, "left": 70.0, "moving": 63.0}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {name: run_closed_loop(BUILTIN_SCENARIOS[name]) for name in BUILTIN_SCENARIOS}
+
+
+@pytest.mark.parametrize("name", list(BUILTIN_SCENARIOS))
+def test_avoids_the_moose_and_stays_on_the_road(runs, name):
+    summary = runs[name].summary
+    assert summary["reached_obstacle"]
+    assert not summary["collision"]
+    assert summary["min_obstacle_clearance_m"] >= 0.0
+    assert not summary["off_road"]
+    assert summary["max_abs_e_m"] <= BUILTIN_SCENARIOS[name].road_half_width_m
+    assert summary["plans"]["count"] >= 15
+    assert summary["plans"]["failed"] <= 2
+
+
+@pytest.mark.parametrize("name", sorted(PAPER_KMH))
+def test_speed_at_the_obstacle_is_the_papers(runs, name):
+    assert runs[name].summary["v_at_obstacle_kmh"] == pytest.approx(PAPER_KMH[name], abs=3.0)
+
+
+def test_the_moving_moose_lets_the_car_brake_harder(runs):
+    v = {name: runs[name].summary["v_at_obstacle_kmh"] for name in PAPER_KMH}
+    assert v["right"] < v["moving"] < v["left"]
+
+
+@pytest.mark.parametrize("name", list(BUILTIN_SCENARIOS))
+def test_behaviour_the_paper_describes(runs, name):
+    c = runs[name].trace.columns()
+    speed = np.hypot(c["vx"], c["vy"])
+    before = c["s"] < 20.0
+    # heavy braking up to the obstacle, at the limit of friction while swerving: mean deceleration
+    # above 0.55 g and mean total acceleration of the centre of mass above 0.85 g
+    duration = c["time_s"][before][-1] - c["time_s"][0]
+    mean_decel = (speed[0] - speed[before][-1]) / duration
+    assert mean_decel > 0.55 * 9.81
+    ax = c["vx_dot"] - c["r"] * c["vy"]
+    ay = c["vy_dot"] + c["r"] * c["vx"]
+    assert np.mean(np.hypot(ax, ay)[before]) > 0.85 * 9.81
+    # front brake torques well above the rear ones (load transfer)
+    front = -(c["T_1"] + c["T_2"]).mean()
+    rear = -(c["T_3"] + c["T_4"]).mean()
+    assert front > 1.5 * rear > 0
+    # modest body slip and steering while the car is fast
+    assert runs[name].summary["max_body_slip_deg"] < 12.0
+    fast = speed > 5.0
+    assert np.degrees(np.max(np.abs(c["delta"][fast]))) < 25.0
+    # just after the obstacle the planner trades braking for lateral acceleration
+    after = (c["s"] > 22.0) & (c["s"] < 28.0)
+    assert np.mean(np.abs(c["a_perp_ref"][after])) > np.mean(np.abs(c["a_perp_ref"][c["s"] < 2.0]))
+
+
+def test_near_standstill_hands_over_to_straight_line_braking():
+    slow = Scenario("slow", initial_speed_kmh=25.0, end_s_m=40.0,
+                    obstacle=BUILTIN_SCENARIOS["straight"].obstacle)
+    result = run_closed_loop(slow)
+    assert result.controller.handed_over
+    assert result.summary["end_reason"].startswith("nearly stopped")
+    # no plan spent long in the solver
+    assert result.summary["plans"]["solve_ms_max"] < 1000.0

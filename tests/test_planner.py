@@ -1,0 +1,73 @@
+"""The motion planner (12): pure braking without an obstacle, the constraints with one, warm starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ecu.constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
+from ecu.controller import plan_is_usable
+from ecu.planner import MotionPlanner, PlannerParams, braking_plan, predict_start_state
+
+P = PlannerParams()
+STRAIGHT = RoadKnowledge((0.0,), (0.0,), 2.5, -2.5)
+MOOSE = ObstacleKnowledge(20.0, 22.0, 1.3, 0.0, 0.0)
+
+
+@pytest.fixture(scope="module")
+def planner() -> MotionPlanner:
+    return MotionPlanner(P)
+
+
+def solve(planner, start_s, state, road=STRAIGHT, obstacle=None, previous=None):
+    nodes = planner.node_positions(start_s)
+    kappa, emin, emax = drivable_bounds(road, obstacle, nodes, 0.0)
+    return planner.solve(start_s, state, kappa, emin, emax, previous=previous)
+
+
+def test_no_obstacle_plans_pure_braking_at_mu_hat_g(planner):
+    plan = solve(planner, 2.0, np.array([0.0, 0.0, 900.0]))  # w stays above w_min over 30 m
+    assert plan_is_usable(plan)
+    # braking as hard as the friction ellipse allows, along the path
+    np.testing.assert_allclose(plan.av, -P.mu_hat * P.gravity_mps2, rtol=1e-4)
+    np.testing.assert_allclose(plan.a_perp, 0.0, atol=1e-3)
+    np.testing.assert_allclose(plan.e, 0.0, atol=1e-4)
+    assert plan.mu == pytest.approx(P.mu_hat, abs=1e-6)
+
+
+def test_every_plan_keeps_e_above_emin_over_the_obstacle(planner):
+    state = np.array([0.0, 0.0, 625.0 - 2 * 10.5 * 2.0])
+    previous = None
+    start = 2.0
+    for _ in range(6):
+        plan = solve(planner, start, state, obstacle=MOOSE, previous=previous)
+        assert plan_is_usable(plan), plan.status
+        in_span = (plan.s_nodes >= 20.0) & (plan.s_nodes <= 22.0)
+        assert in_span.any()
+        assert np.all(plan.e[in_span] >= 1.3 - 1e-6)
+        # the friction ellipse (4) holds for every input
+        usage = plan.av**2 + (P.k * plan.a_perp) ** 2
+        assert np.all(usage <= (plan.mu * P.gravity_mps2) ** 2 * (1 + 1e-6))
+        assert np.all(plan.av <= 1e-6)  # IPOPT relaxes bounds by 1e-8 relative
+        state = predict_start_state(P, plan, STRAIGHT.kappa_at, start, plan.start_state, start + 2)
+        previous = plan
+        start += 2.0
+
+
+def test_warm_starts_need_fewer_iterations_than_cold_starts(planner):
+    first = solve(planner, 2.0, np.array([0.0, 0.0, 583.0]), obstacle=MOOSE)
+    state = predict_start_state(P, first, STRAIGHT.kappa_at, 2.0, first.start_state, 4.0)
+    cold = solve(planner, 4.0, state, obstacle=MOOSE)
+    warm = solve(planner, 4.0, state, obstacle=MOOSE, previous=first)
+    assert plan_is_usable(cold) and plan_is_usable(warm)
+    assert warm.objective == pytest.approx(cold.objective, rel=1e-5)
+    assert warm.iterations < cold.iterations
+
+
+def test_start_state_prediction_with_braking_follows_v2_minus_2as():
+    plan = braking_plan(0.0, 25.0, P)
+    x = predict_start_state(P, plan, STRAIGHT.kappa_at, 0.0, np.array([0.0, 0.0, 625.0]), 2.0)
+    decel = P.mu_hat * P.gravity_mps2
+    # dw/ds = 2 (av - Kd w): close to 625 - 2 * decel * 2 with a little drag
+    assert x[2] == pytest.approx(625.0 - 2 * decel * 2.0 - 2 * P.kd_per_m * 625 * 2.0, rel=1e-3)
+    assert x[0] == 0.0 and x[1] == 0.0
