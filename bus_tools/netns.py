@@ -22,6 +22,8 @@ Facts about python-can's udp_multicast bus (4.6) that callers must know:
 
 from __future__ import annotations
 
+from .errors import MooseHilError
+
 import functools
 import logging
 import os
@@ -45,7 +47,7 @@ _SETUP_SCRIPT = (
 )
 
 
-class NetnsError(RuntimeError):
+class NetnsError(MooseHilError, RuntimeError):
     """A private network namespace is needed but not there (or cannot be made)."""
 
 

@@ -6,6 +6,8 @@ default) python-can's socketcan bus cannot send FD frames. ``vcan_up`` sets it.
 
 from __future__ import annotations
 
+from .errors import MooseHilError
+
 import logging
 import os
 import shutil
@@ -21,7 +23,7 @@ _ARPHRD_CAN = 280
 _SYS_NET = Path("/sys/class/net")
 
 
-class VcanError(RuntimeError):
+class VcanError(MooseHilError, RuntimeError):
     """A vcan interface could not be made; the message says why and what to run."""
 
 

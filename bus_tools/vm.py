@@ -18,6 +18,8 @@ seconds but runs Python roughly 25 times slower than the host.
 
 from __future__ import annotations
 
+from .errors import MooseHilError
+
 import contextlib
 import dataclasses
 import fcntl
@@ -94,7 +96,7 @@ poweroff -f
 """
 
 
-class VmError(RuntimeError):
+class VmError(MooseHilError, RuntimeError):
     """The virtual machine cannot be built or run; the message says why."""
 
 

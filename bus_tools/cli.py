@@ -1,0 +1,528 @@
+"""moose-hil: one command line entry point with subcommands (the DESIGN.md contract).
+
+    moose-hil run        ECU and plant as two processes (plus the bus recorder), one summary
+    moose-hil plant      the vehicle node            moose-hil ecu    the controller node
+    moose-hil scenarios  the built-in scenarios       moose-hil vcan   up | down | status
+    moose-hil busload    bus load from the DBC        moose-hil bench  the benchmarks
+
+Errors print ``error: ...`` and exit 1; ``--debug`` adds the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+log = logging.getLogger("moose_hil")
+
+
+class CliError(Exception):
+    """A problem the user can fix: printed as ``error: ...``."""
+
+
+# -- shared options ----------------------------------------------------------------------------
+def _add_bus_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("bus (python-can configuration: arguments, then CAN_* "
+                                      "environment, then config files)")
+    group.add_argument("--interface", "-i", help="python-can interface (default: socketcan)")
+    group.add_argument("--channel", "-c", help="channel (default: vcan0 for socketcan)")
+    group.add_argument("--can-config", metavar="PATH",
+                       help="a python-can config file (instead of ~/.canrc etc.)")
+    group.add_argument("--can-context", metavar="SECTION", help="section of the config file")
+
+
+def _add_recording_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("recording")
+    out = group.add_mutually_exclusive_group()
+    out.add_argument("--rrd", metavar="PATH", help="save the Rerun recording to PATH")
+    out.add_argument("--spawn", action="store_true", help="open a Rerun viewer and stream to it")
+    out.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer")
+
+
+def _add_controller_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--planner-backend", default="ipopt", choices=("ipopt", "ipopt-tuned"),
+                        help="NLP back end (ipopt: the paper's plain IPOPT)")
+    parser.add_argument("--predictive-obstacle", action="store_true",
+                        help="plan with the obstacle edge where it will be (default: observed)")
+
+
+def _bus_config(args) -> dict:
+    from .bus import resolve_bus_config
+    return resolve_bus_config(args.interface, args.channel, config_file=args.can_config,
+                              context=args.can_context)
+
+
+def _write_json(path: str | Path, data: dict) -> None:
+    """Write atomically: a half-written summary must never look complete."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    import numpy as np
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def _save_npz(path: str | Path, columns: dict) -> None:
+    import numpy as np
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, **columns)
+    os.replace(tmp, path)
+
+
+# -- subcommands -------------------------------------------------------------------------------
+def cmd_scenarios(args) -> int:
+    from plant.scenario import BUILTIN_SCENARIOS, SCENARIO_DESCRIPTIONS
+    for name, scenario in BUILTIN_SCENARIOS.items():
+        print(f"{name:10s} {SCENARIO_DESCRIPTIONS[name]}; {scenario.initial_speed_kmh:g} km/h, "
+              f"ends at {scenario.end_s_m:g} m")
+    print("\nor a TOML file: see the README (name, initial_speed_kmh, road_half_width_m, end_s_m, "
+          "[[curvature]], [obstacle])")
+    return 0
+
+
+def cmd_busload(args) -> int:
+    from .busload import compute_load, format_report
+    from .codec import load_database
+    report = compute_load(load_database(args.dbc), bitrate=args.bitrate,
+                          data_bitrate=args.data_bitrate)
+    print(format_report(report))
+    return 0
+
+
+def cmd_vcan(args) -> int:
+    from . import vcan
+    if args.action == "status":
+        print(vcan.vcan_status(args.channel))
+        return 0
+    try:
+        commands = vcan.vcan_up(args.channel) if args.action == "up" else \
+            vcan.vcan_down(args.channel)
+    except vcan.VcanError as exc:
+        raise CliError(str(exc)) from exc
+    for command in commands:
+        print(command)
+    print(vcan.vcan_status(args.channel))
+    return 0
+
+
+def _recorder_for(args, part: str):
+    """A node-side Rerun recorder, or None when no recording was asked for."""
+    if not (getattr(args, "rrd", None) or getattr(args, "spawn", False) or
+            getattr(args, "connect", None)):
+        return None
+    from .node_recording import NodeRecorder
+    return NodeRecorder(part=part, recording_id=args.recording_id or str(uuid.uuid4()),
+                        rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect)
+
+
+def cmd_plant(args) -> int:
+    from plant.node import PlantNode, PlantSettings
+    from plant.scenario import ScenarioError, load_scenario
+    from .bus import open_bus
+    from .node_bus import NodeBus
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        raise CliError(str(exc)) from exc
+    config = _bus_config(args)
+    settings = PlantSettings(mode=args.mode, until_s_m=args.until_s,
+                             wait_for_ecu_s=args.wait_for_ecu_s,
+                             realtime_priority=args.rt_priority)
+    node_bus = NodeBus(open_bus(config), "PLANT")
+    recorder = _recorder_for(args, "plant")
+    node = PlantNode(node_bus, scenario, settings, config, recorder=recorder)
+    if recorder is not None:
+        recorder.start_plant(scenario)
+    print(f"plant: scenario {scenario.name}, {args.mode}, on {config['interface']}:"
+          f"{config['channel']}; waiting for the ECU ...", file=sys.stderr)
+    try:
+        result = node.run()
+    finally:
+        node_bus.close()
+        result = getattr(node, "result", None)
+        if result is not None:
+            if args.summary:
+                _write_json(args.summary, result.summary)
+            if args.trace:
+                _save_npz(args.trace, result.columns())
+            if args.plan_diagnostics:
+                _write_json(args.plan_diagnostics, {"plans": result.plan_diagnostics})
+        if recorder is not None:
+            recorder.close()
+    s = result.summary
+    print(f"plant: {s['end_reason']}; v at obstacle {s['v_at_obstacle_kmh']:.1f} km/h, "
+          f"clearance {s['min_obstacle_clearance_m']:.2f} m, collision {s['collision']}, "
+          f"off road {s['off_road']}, {s['plans']['count']} plans", file=sys.stderr)
+    return 0
+
+
+def cmd_ecu(args) -> int:
+    from dataclasses import replace
+    from ecu.controller import ControllerSettings
+    from ecu.node import EcuNode, EcuSettings
+    from ecu.planner import MotionPlanner, SolverSettings
+    from .bus import open_bus
+    from .node_bus import NodeBus
+    config = _bus_config(args)
+    controller = replace(ControllerSettings(), solver=SolverSettings(backend=args.planner_backend),
+                         predictive_obstacle=args.predictive_obstacle)
+    settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s)
+    planner = MotionPlanner(controller.planner, controller.solver)
+    node_bus = NodeBus(open_bus(config), "ECU")
+    recorder = _recorder_for(args, "ecu")
+    node = EcuNode(node_bus, settings, planner=planner, recorder=recorder)
+    print(f"ecu: on {config['interface']}:{config['channel']}, planner {args.planner_backend}; "
+          "announcing ...", file=sys.stderr)
+    try:
+        result = node.run()
+    finally:
+        node_bus.close()
+        result = node.result
+        if args.trace:
+            _save_npz(args.trace, result.columns())
+        if args.plans:
+            from .plans_io import save_plans
+            save_plans(args.plans, result)
+        if recorder is not None:
+            recorder.close()
+    print(f"ecu: {result.end_reason}; {len(result.records)} plans; safe state "
+          f"{result.safe_state}", file=sys.stderr)
+    return 0
+
+
+def cmd_record(args) -> int:
+    """The bus recorder: every frame on the bus in candump -L format (python-can's writer)."""
+    import can
+    from .bus import open_bus
+    config = _bus_config(args)
+    bus = open_bus(config)
+    channel_name = str(config.get("channel")) if config.get("interface") == "socketcan" else \
+        "can0"
+    path = Path(args.candump)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = can.CanutilsLogWriter(str(path), channel=channel_name)
+    stop = {"flag": False}
+
+    def _stop(signum, frame):
+        stop["flag"] = True
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    count = 0
+    ready = Path(args.ready_file) if args.ready_file else None
+    if ready:
+        ready.write_text("ready\n")
+    try:
+        while not stop["flag"]:
+            msg = bus.recv(0.1)
+            if msg is not None:
+                msg.channel = channel_name
+                writer.on_message_received(msg)
+                count += 1
+    finally:
+        writer.stop()
+        bus.shutdown()
+    print(f"record: {count} frames to {path}", file=sys.stderr)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+    return run_bench(args)
+
+
+# -- the launcher ------------------------------------------------------------------------------
+def _self_command() -> list[str]:
+    return [sys.executable, "-m", "bus_tools.cli"]
+
+
+def cmd_run(args) -> int:
+    from .netns import can_unshare, in_private_netns, private_netns_command
+    from .vcan import socketcan_available, vcan_ready
+    interface_named = bool(args.interface or os.environ.get("CAN_INTERFACE") or
+                           os.environ.get("CAN_CONFIG") or args.can_config)
+    config = _bus_config(args)
+    if config["interface"] == "socketcan" and not interface_named and not in_private_netns():
+        if not socketcan_available():
+            print("moose-hil: this kernel has no SocketCAN (CONFIG_CAN not set): vcan0 cannot "
+                  "exist here.", file=sys.stderr)
+            if os.geteuid() == 0 and can_unshare():
+                print("moose-hil: running both nodes over udp_multicast inside a private network "
+                      "namespace instead (no packet can leave this machine).", file=sys.stderr)
+                raw = args.raw_argv
+                at = raw.index("run")
+                argv = [*_self_command(), *raw[:at], "run", *raw[at + 1:],
+                        "--interface", "udp_multicast"]
+                return subprocess.call(private_netns_command(argv))
+            raise CliError(
+                "no SocketCAN on this kernel and not root: expected one of\n"
+                "  sudo moose-hil run ...            (udp_multicast in a private network "
+                "namespace)\n"
+                "  moose-hil run --interface virtual  (both nodes in one machine, python-can's "
+                "in-process bus cannot cross processes: use udp_multicast)\n"
+                "  a kernel with vcan: sudo moose-hil vcan up")
+        if not vcan_ready(str(config["channel"])):
+            raise CliError(f"CAN channel {config['channel']!r} is not up with CAN FD: expected "
+                           "`sudo moose-hil vcan up` first (or --interface/--channel)")
+    if config["interface"] == "virtual":
+        raise CliError("python-can's 'virtual' interface works inside one process only: "
+                       "`moose-hil run` starts two processes; expected socketcan, udp_multicast "
+                       "or a hardware interface")
+    return _launch(args, config)
+
+
+def _launch(args, config: dict) -> int:
+    workdir = Path(tempfile.mkdtemp(prefix="moose-hil-run-"))
+    recording_id = str(uuid.uuid4())
+    bus_args = ["--interface", str(config["interface"]), "--channel", str(config["channel"])]
+    if args.can_config:
+        bus_args += ["--can-config", args.can_config]
+    if args.can_context:
+        bus_args += ["--can-context", args.can_context]
+    debug = ["--debug"] if args.debug else []
+    summary_part = workdir / "summary.json"
+    plant_trace, ecu_trace = workdir / "plant.npz", workdir / "ecu.npz"
+    plans_file = workdir / "plans.json"
+    rec_args_plant, rec_args_ecu, rrd_parts = [], [], []
+    if args.rrd or args.spawn or args.connect:
+        common = ["--recording-id", recording_id]
+        if args.rrd:
+            rrd_parts = [workdir / "plant.rrd", workdir / "ecu.rrd"]
+            rec_args_plant = [*common, "--rrd", str(rrd_parts[0])]
+            rec_args_ecu = [*common, "--rrd", str(rrd_parts[1])]
+        elif args.spawn:
+            from .recording import spawn_viewer
+            url = spawn_viewer()
+            rec_args_plant = rec_args_ecu = [*common, "--connect", url]
+        else:
+            rec_args_plant = rec_args_ecu = [*common, "--connect", args.connect]
+    env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
+    procs: dict[str, subprocess.Popen] = {}
+    started = time.perf_counter()
+    try:
+        if args.candump:
+            ready = workdir / "recorder.ready"
+            procs["recorder"] = subprocess.Popen(
+                [*_self_command(), *debug, "record", *bus_args, "--candump", args.candump,
+                 "--ready-file", str(ready)], env=env)
+            _wait_for_file(ready, procs["recorder"], 30.0)
+        ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, "--trace", str(ecu_trace),
+                   "--plans", str(plans_file), "--planner-backend", args.planner_backend,
+                   *rec_args_ecu]
+        if args.predictive_obstacle:
+            ecu_cmd.append("--predictive-obstacle")
+        procs["ecu"] = subprocess.Popen(ecu_cmd, env=env)
+        plant_cmd = [*_self_command(), *debug, "plant", *bus_args, "--scenario", args.scenario,
+                     "--mode", args.mode, "--summary", str(summary_part),
+                     "--trace", str(plant_trace), *rec_args_plant]
+        if args.until_s is not None:
+            plant_cmd += ["--until-s", str(args.until_s)]
+        if args.faults:
+            plant_cmd += ["--faults", args.faults]
+        procs["plant"] = subprocess.Popen(plant_cmd, env=env)
+        plant_rc = procs["plant"].wait()
+        try:
+            ecu_rc = procs["ecu"].wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            log.warning("the ECU did not stop after the plant: terminating it")
+            procs["ecu"].terminate()
+            ecu_rc = procs["ecu"].wait(timeout=10)
+    except KeyboardInterrupt:
+        print("moose-hil: interrupted, stopping the nodes ...", file=sys.stderr)
+        plant_rc, ecu_rc = 130, 130
+    finally:
+        for name in ("plant", "ecu", "recorder"):
+            proc = procs.get(name)
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT if name != "recorder" else signal.SIGTERM)
+        for name, proc in procs.items():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    wall = time.perf_counter() - started
+    if not summary_part.exists():
+        raise CliError(f"the plant wrote no summary (exit code {plant_rc}); see its messages "
+                       "above")
+    summary = json.loads(summary_part.read_text())
+    summary["wall_time_s"] = wall
+    summary["processes"] = {"plant_exit": plant_rc, "ecu_exit": ecu_rc}
+    if plans_file.exists():
+        from .plans_io import load_plans
+        plans = load_plans(plans_file)
+    else:
+        plans = None
+    if rrd_parts:
+        from .recording import merge_rrd_parts
+        existing = [p for p in rrd_parts if p.exists()]
+        if existing:
+            merge_rrd_parts(existing, Path(args.rrd))
+            summary["recording"] = str(args.rrd)
+    if args.figures:
+        from .figures_io import write_run_figures
+        paths = write_run_figures(Path(args.figures), plant_trace, ecu_trace, plans,
+                                  args.scenario)
+        summary["figures"] = [str(p) for p in paths]
+    if args.candump:
+        summary["candump"] = args.candump
+    if args.summary:
+        _write_json(args.summary, summary)
+    _print_summary(summary)
+    if plant_rc != 0:
+        raise CliError(f"the plant node failed (exit code {plant_rc}); the summary above is "
+                       f"what it judged before it stopped")
+    return 0
+
+
+def _wait_for_file(path: Path, proc: subprocess.Popen, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        if proc.poll() is not None:
+            raise CliError(f"the bus recorder exited (code {proc.returncode}) before it was "
+                           "ready")
+        if time.monotonic() > deadline:
+            raise CliError("the bus recorder did not become ready within "
+                           f"{timeout_s:g} s")
+        time.sleep(0.05)
+
+
+def _print_summary(s: dict) -> None:
+    bus = s.get("bus", {})
+    plans = s.get("plans", {})
+    print(f"scenario {s['scenario']} ({s['mode']}, {s['interface']}:{s['channel']}): "
+          f"{s.get('end_reason', '')}")
+    print(f"  speed at the obstacle {s['v_at_obstacle_kmh']:.1f} km/h, clearance "
+          f"{s['min_obstacle_clearance_m']:.2f} m, max |e| {s['max_abs_e_m']:.2f} m, "
+          f"collision {s['collision']}, off road {s['off_road']}")
+    print(f"  final speed {s['final_speed_kmh']:.1f} km/h, max body slip "
+          f"{s['max_body_slip_deg']:.1f} deg")
+    print(f"  plans {plans.get('count')}: solve median {plans.get('solve_ms_median', 0):.1f} ms, "
+          f"max {plans.get('solve_ms_max', 0):.1f} ms, missed {plans.get('missed')}")
+    print(f"  bus: sent {bus.get('frames_sent')}, received {bus.get('frames_received')}, "
+          f"rejected {bus.get('rejected')}, command timeouts {bus.get('command_timeouts')}, "
+          f"latency p50 {bus.get('latency_us_p50', 0):.0f} us p99 "
+          f"{bus.get('latency_us_p99', 0):.0f} us")
+    print(f"  sim {s['sim_time_s']:.3f} s in {s['wall_time_s']:.1f} s wall")
+
+
+# -- parser ------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="moose-hil",
+        description="HIL-style emulation of the moose-avoidance manoeuvre: ECU and plant as CAN "
+                    "nodes exchanging DBC-encoded frames.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run ECU and plant as two processes")
+    run.add_argument("--scenario", default="moving", help="built-in name or TOML file")
+    run.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    _add_bus_options(run)
+    _add_recording_options(run)
+    run.add_argument("--figures", metavar="DIR", help="write the paper's figures as PNG")
+    run.add_argument("--summary", metavar="PATH", help="write the run summary JSON")
+    run.add_argument("--candump", metavar="PATH", help="log every frame in candump -L format")
+    run.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
+    run.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
+    _add_controller_options(run)
+    run.set_defaults(func=cmd_run)
+
+    plant = sub.add_parser("plant", help="the vehicle node")
+    plant.add_argument("--scenario", default="moving", help="built-in name or TOML file")
+    plant.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
+    _add_bus_options(plant)
+    _add_recording_options(plant)
+    plant.add_argument("--recording-id", help="Rerun recording id shared with the ECU")
+    plant.add_argument("--summary", metavar="PATH", help="write the run summary JSON")
+    plant.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
+    plant.add_argument("--plan-diagnostics", metavar="PATH", help="save ECU_PLAN_DIAG (json)")
+    plant.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
+    plant.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
+    plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
+    plant.add_argument("--rt-priority", type=int, default=0,
+                       help="try SCHED_FIFO with this priority in real time")
+    plant.set_defaults(func=cmd_plant)
+
+    ecu = sub.add_parser("ecu", help="the controller node")
+    _add_bus_options(ecu)
+    _add_recording_options(ecu)
+    ecu.add_argument("--recording-id", help="Rerun recording id shared with the plant")
+    ecu.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
+    ecu.add_argument("--plans", metavar="PATH", help="save every plan (json)")
+    ecu.add_argument("--wait-for-plant-s", type=float, default=120.0)
+    _add_controller_options(ecu)
+    ecu.set_defaults(func=cmd_ecu)
+
+    record = sub.add_parser("record", help="log every frame on the bus (candump -L format)")
+    _add_bus_options(record)
+    record.add_argument("--candump", required=True, metavar="PATH")
+    record.add_argument("--ready-file", help=argparse.SUPPRESS)
+    record.set_defaults(func=cmd_record)
+
+    scen = sub.add_parser("scenarios", help="list the built-in scenarios")
+    scen.set_defaults(func=cmd_scenarios)
+
+    vcan = sub.add_parser("vcan", help="create, remove or report vcan0")
+    vcan.add_argument("action", choices=("up", "down", "status"))
+    vcan.add_argument("--channel", default="vcan0")
+    vcan.set_defaults(func=cmd_vcan)
+
+    busload = sub.add_parser("busload", help="bus load computed from the DBC and cycle times")
+    busload.add_argument("--bitrate", type=int, default=500_000, help="nominal bit rate")
+    busload.add_argument("--data-bitrate", type=int, default=2_000_000,
+                         help="CAN FD data-phase bit rate")
+    busload.add_argument("--dbc", help="DBC file (default: dbc/moose_hil.dbc)")
+    busload.set_defaults(func=cmd_busload)
+
+    bench = sub.add_parser("bench", help="benchmark every real-time budget")
+    bench.add_argument("--json", metavar="PATH", help="write the results (contract JSON)")
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    bench.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.raw_argv = argv  # what `run` re-executes inside a private network namespace
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(name)s: %(levelname)s: %(message)s")
+    if args.command is None:
+        parser.print_help()
+        return 1
+    from plant.scenario import ScenarioError
+    from .errors import MooseHilError
+    try:
+        return args.func(args)
+    except (CliError, MooseHilError, ScenarioError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""One node's view of the bus: python-can bus + the DBC packer and parser + counters.
+
+The small public surface both nodes use: ``send(name, signals)``, ``recv(timeout_s)`` (a checked,
+decoded frame or None), ``stats()``. Time for the parser's freshness is the monotonic clock read
+here, in the node loop's layer; the maths never sees it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import can
+
+from .codec import Decoded, Packer, Parser, load_database
+from .errors import BusUnavailableError
+
+log = logging.getLogger(__name__)
+
+
+class NodeBus:
+    """A DBC node (``ECU`` or ``PLANT``) on an open python-can bus."""
+
+    def __init__(self, bus: can.BusABC, node: str, db=None, max_delta_counter: int = 1,
+                 on_frame=None) -> None:
+        self.bus = bus
+        self.node = node
+        self.db = db or load_database()
+        self.packer = Packer(self.db, node)
+        self.parser = Parser(self.db, node, max_delta_counter=max_delta_counter)
+        self.frames_sent = 0
+        self.send_errors = 0
+        self._on_frame = on_frame  # optional tap (e.g. fault injection, recorder) of sent frames
+
+    def send(self, message_name: str, signals: dict) -> can.Message:
+        msg = self.packer.pack(message_name, signals)
+        self.send_message(msg)
+        return msg
+
+    def send_message(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanOperationError as exc:
+            self.send_errors += 1
+            raise BusUnavailableError(f"sending {msg.arbitration_id:#x} on the bus failed: "
+                                      f"{exc}") from exc
+        self.frames_sent += 1
+
+    def recv(self, timeout_s: float | None) -> Decoded | None:
+        """Next frame for this node that passes every check, or None (timeout, rejected, own)."""
+        try:
+            msg = self.bus.recv(timeout_s)
+        except can.CanOperationError as exc:
+            raise BusUnavailableError(f"receiving from the bus failed: {exc}") from exc
+        if msg is None:
+            return None
+        return self.parser.parse(msg, time.monotonic_ns())
+
+    def recv_until(self, deadline_ns: int):
+        """Yield accepted frames until the monotonic deadline."""
+        while True:
+            remaining = (deadline_ns - time.monotonic_ns()) * 1e-9
+            if remaining <= 0:
+                return
+            decoded = self.recv(remaining)
+            if decoded is not None:
+                yield decoded
+
+    @property
+    def frames_received(self) -> int:
+        return sum(self.parser.accepted.values()) + self.parser.rejected
+
+    def stats(self) -> dict:
+        return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
+                "rejected": self.parser.rejected,
+                "rejected_by_reason": {k: v for k, v in self.parser.rejected_by_reason.items()
+                                       if v},
+                "own_frames_ignored": self.parser.own_frames}
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        except Exception:  # noqa: BLE001 - shutting down a broken bus must not mask the cause
+            log.debug("bus shutdown failed", exc_info=True)

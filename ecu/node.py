@@ -1,0 +1,295 @@
+"""The ECU node: the controller on the bus. It knows only what the bus tells it.
+
+Loop: announce itself (ECU_STATUS ready) until the plant starts; learn the road (ENV_ROAD) and
+the obstacle (ENV_OBSTACLE); answer every PLANT_STATE with an ECU_COMMAND that echoes the tick;
+publish the plan diagnostics (ECU_PLAN_DIAG) per plan and the reference (ECU_REFERENCE) at
+100 Hz. The mode comes from the plant's PLANT_STATUS: in lockstep the planner solves in this
+thread (deterministic: the plant waits), in real time on a worker thread.
+
+Safe state: when no valid PLANT_STATE arrives for ``state_timeout_ms`` the ECU stops commanding
+(no ECU_COMMAND at all) and reports ``safe_state`` in ECU_STATUS. It does not keep sending the
+last command: a stale command from an ECU that lost its inputs must not keep steering; silence
+lets the plant's own command timeout engage its documented fallback.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from bus_tools.bus import open_bus
+from bus_tools.errors import NodeError
+from bus_tools.node_bus import NodeBus
+
+from .constraints import ObstacleKnowledge, RoadKnowledge
+from .controller import Controller, ControllerSettings
+from .follower import Measurement
+from .planner import MotionPlanner
+
+log = logging.getLogger(__name__)
+
+ECU_TRACE_FIELDS = (
+    "tick", "time_s", "s", "steer_rate", "T_1", "T_2", "T_3", "T_4",
+    "av_ref", "a_perp_ref", "sigma_ref", "theta_s", "lambda", "mz_des", "mz_est",
+    "alpha_star_r", "alpha_des_r", "alpha_des_1", "alpha_des_2", "plan_id",
+)
+_STATUS_CODES = {"solved": 0, "failed": 1, "late": 2, "handover_braking": 3,
+                 "max_iterations": 4, "infeasible": 5}
+
+
+@dataclass(frozen=True)
+class EcuSettings:
+    """How the ECU node runs."""
+
+    controller: ControllerSettings = ControllerSettings()
+    """Planner, follower and solver settings (the mode's synchronous flag is set from the bus)."""
+    state_timeout_ms: float = 100.0
+    """No valid PLANT_STATE for this long (wall time) while running: safe state."""
+    wait_for_plant_s: float = 120.0
+    """Give up when no plant starts within this time."""
+    plant_gone_s: float = 5.0
+    """In safe state, exit when the plant has said nothing for this long."""
+    announce_period_ms: float = 100.0
+    """ECU_STATUS period while waiting for the plant."""
+    reference_period_ticks: int = 10
+    """ECU_REFERENCE every this many state frames (100 Hz)."""
+    status_period_ticks: int = 100
+    """ECU_STATUS every this many state frames while running."""
+
+
+@dataclass
+class EcuResult:
+    """What the ECU node leaves behind."""
+
+    trace_rows: list = field(default_factory=list)
+    records: list = field(default_factory=list)
+    plans: list = field(default_factory=list)
+    first_plan: object = None
+    bus: dict = field(default_factory=dict)
+    end_reason: str = ""
+    safe_state: bool = False
+    mode: str = "unknown"
+
+    def columns(self) -> dict[str, np.ndarray]:
+        if not self.trace_rows:
+            return {name: np.zeros(0) for name in ECU_TRACE_FIELDS}
+        array = np.asarray(self.trace_rows, dtype=float)
+        return {name: array[:, i] for i, name in enumerate(ECU_TRACE_FIELDS)}
+
+
+def _status_code(record) -> int:
+    if record.status == "late":
+        return _STATUS_CODES["late"]
+    if record.success:
+        return _STATUS_CODES["solved"]
+    if "Maximum_Iterations" in record.status:
+        return _STATUS_CODES["max_iterations"]
+    if "Infeasible" in record.status:
+        return _STATUS_CODES["infeasible"]
+    return _STATUS_CODES["failed"]
+
+
+def _finite(value: float, default: float = 0.0) -> float:
+    return value if isinstance(value, (int, float)) and math.isfinite(value) else default
+
+
+def _clip(value: float, low: float, high: float) -> float:
+    return min(max(value, low), high)
+
+
+class EcuNode:
+    """The ECU's loop over an open ``NodeBus``."""
+
+    def __init__(self, node_bus: NodeBus, settings: EcuSettings = EcuSettings(),
+                 planner: MotionPlanner | None = None, recorder=None) -> None:
+        self.nb = node_bus
+        self.settings = settings
+        self.planner = planner or MotionPlanner(settings.controller.planner,
+                                                settings.controller.solver)
+        self.controller: Controller | None = None
+        self.result = EcuResult()
+        self.recorder = recorder
+        self._road_segments: dict[int, tuple[float, float, float, float]] = {}
+        self._road_count: int | None = None
+        self._obstacle: ObstacleKnowledge | None = None
+        self._road: RoadKnowledge | None = None
+        self._last_tick: int | None = None
+        self._states_seen = 0
+        self._records_sent = 0
+
+    # -- knowledge from the bus ----------------------------------------------------------------
+    def _on_road(self, sig: dict) -> None:
+        self._road_count = int(sig["segment_count"])
+        self._road_segments[int(sig["segment_index"])] = (
+            sig["from_s"], sig["kappa"], sig["emax_m"], sig["emin_m"])
+        if self._road is None and len(self._road_segments) >= self._road_count:
+            segments = [self._road_segments[i] for i in range(self._road_count)]
+            self._road = RoadKnowledge(tuple(s[0] for s in segments),
+                                       tuple(s[1] for s in segments),
+                                       segments[0][2], segments[0][3])
+            log.info("road known: %d segments", self._road_count)
+            if self.controller is not None:
+                self.controller.set_road(self._road)
+
+    def _on_obstacle(self, sig: dict) -> None:
+        if int(sig["present"]):
+            self._obstacle = ObstacleKnowledge(sig["from_s"], sig["to_s"], sig["edge"],
+                                               sig["speed_mps"], sig["measured_tick"] * 1e-3)
+        else:
+            self._obstacle = None
+        if self.controller is not None:
+            self.controller.set_obstacle(self._obstacle)
+
+    def _ensure_controller(self, mode: str) -> None:
+        if self.controller is not None:
+            return
+        synchronous = mode != "realtime"
+        settings = replace(self.settings.controller, synchronous=synchronous)
+        self.controller = Controller(settings, planner=self.planner)
+        self.result.mode = mode
+        if self._road is not None:
+            self.controller.set_road(self._road)
+        self.controller.set_obstacle(self._obstacle)
+        log.info("controller ready, mode %s (planner %s)", mode,
+                 "synchronous" if synchronous else "on a worker thread")
+
+    # -- the state frame -----------------------------------------------------------------------
+    def _on_state(self, sig: dict) -> None:
+        tick = int(sig["tick"])
+        if self.controller is None:
+            self._ensure_controller("lockstep")
+        controller = self.controller
+        dt_s = 1e-3 if self._last_tick is None else max(tick - self._last_tick, 1) * 1e-3
+        self._last_tick = tick
+        meas = Measurement(dpsi=sig["dpsi"], vx=sig["vx"], vy=sig["vy"], r=sig["r"],
+                           delta=sig["delta"], vx_dot=sig["vx_dot"], vy_dot=sig["vy_dot"],
+                           alpha=(sig["alpha_1"], sig["alpha_2"], sig["alpha_3"], sig["alpha_4"]),
+                           fz=(sig["Fz_1"], sig["Fz_2"], sig["Fz_3"], sig["Fz_4"]))
+        if self._road is None:
+            # no road yet: brake straight (the controller needs the road to plan)
+            controller.set_road(RoadKnowledge((0.0,), (0.0,), 2.5, -2.5))
+        out = controller.step(tick * 1_000_000, sig["s"], sig["e"], meas, dt_s)
+        steer = _clip(out.steer_rate_radps, -10.0, 10.0)
+        torques = [_clip(t, -10000.0, 0.0) for t in out.brake_torque_nm]
+        self.nb.send("ECU_COMMAND", {"tick_answered": tick, "steer_rate": steer,
+                                     "brake_torque_1": torques[0], "brake_torque_2": torques[1],
+                                     "brake_torque_3": torques[2], "brake_torque_4": torques[3]})
+        self._states_seen += 1
+        av, a_perp, sigma = controller.last_reference
+        plan_id = controller.active.plan_id if controller.active is not None else -1
+        self.result.trace_rows.append((
+            tick, tick * 1e-3, sig["s"], steer, *torques, av, a_perp, sigma, out.theta_s,
+            out.lambda_, out.mz_des, out.mz_est, out.alpha_star_rear, out.alpha_des_rear,
+            *out.alpha_des_front, plan_id))
+        if self._states_seen % self.settings.reference_period_ticks == 0:
+            self.nb.send("ECU_REFERENCE", {
+                "theta_s": _clip(out.theta_s, -8, 8), "av": _clip(av, -50, 50),
+                "a_perp": _clip(a_perp, -50, 50), "sigma": _clip(sigma, -2, 2),
+                "lambda": out.lambda_, "Mz_des": _clip(out.mz_des, -10000, 10000)})
+        if self._states_seen % self.settings.status_period_ticks == 0:
+            self._send_status("running")
+        self._send_new_plan_diagnostics()
+        if self.recorder is not None:
+            self.recorder.on_ecu_step(self)
+
+    def _send_new_plan_diagnostics(self) -> None:
+        records = self.controller.records
+        while self._records_sent < len(records):
+            record = records[self._records_sent]
+            self._records_sent += 1
+            solve_ms = _finite(record.solve_ms)
+            self.nb.send("ECU_PLAN_DIAG", {
+                "plan_id": max(record.plan_id, 0) % 65536,
+                "objective": _clip(_finite(record.objective), -1e37, 1e37),
+                "start_s": _clip(record.start_s_m, 0, 335), "solve_ms": _clip(solve_ms, 0, 10000),
+                "iterations": max(record.iterations, 0) % 65536,
+                "status": _status_code(record), "missed": int(record.missed),
+                "mu": _clip(_finite(record.mu), -5, 5),
+                "budget_ms": _clip(record.budget_ms, 0, 10000),
+                "slack_ms": _clip(record.budget_ms - solve_ms, -10000, 10000)})
+
+    def _send_status(self, state: str, error: str = "none") -> None:
+        self.nb.send("ECU_STATUS", {"state": state, "plans_done": len(
+            self.controller.records) % 65536 if self.controller else 0,
+            "last_error_code": error})
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> EcuResult:
+        st = self.settings
+        start = time.monotonic_ns()
+        next_announce = start
+        running = False
+        last_state_ns = None
+        last_any_ns = start
+        try:
+            while True:
+                now = time.monotonic_ns()
+                if not running:
+                    if now >= next_announce:
+                        self._send_status("ready")
+                        next_announce = now + int(st.announce_period_ms * 1e6)
+                    if now - start > st.wait_for_plant_s * 1e9:
+                        raise NodeError(f"no plant started within {st.wait_for_plant_s:g} s on "
+                                        "the bus: expected PLANT_STATE frames from a "
+                                        "`moose-hil plant` node")
+                    timeout = max((next_announce - now) * 1e-9, 0.0)
+                else:
+                    timeout = st.state_timeout_ms * 1e-3
+                decoded = self.nb.recv(min(timeout, 0.05) if not running else timeout)
+                now = time.monotonic_ns()
+                if decoded is None:
+                    if running and last_state_ns is not None and not self.result.safe_state and \
+                            now - last_state_ns > st.state_timeout_ms * 1e6:
+                        log.warning("no valid PLANT_STATE for %.0f ms: safe state (commands "
+                                    "stopped)", (now - last_state_ns) * 1e-6)
+                        self.result.safe_state = True
+                        self._send_status("safe_state", "state_timeout")
+                    if self.result.safe_state and now - last_any_ns > st.plant_gone_s * 1e9:
+                        self.result.end_reason = "plant silent"
+                        return self.result
+                    continue
+                last_any_ns = now
+                name, sig = decoded.name, decoded.signals
+                if name == "PLANT_STATE":
+                    if self.result.safe_state:
+                        continue  # stays safe: a lost plant does not get control back mid-run
+                    running = True
+                    last_state_ns = now
+                    self._on_state(sig)
+                elif name == "ENV_ROAD":
+                    self._on_road(sig)
+                elif name == "ENV_OBSTACLE":
+                    self._on_obstacle(sig)
+                elif name == "PLANT_STATUS":
+                    run_state = str(sig["run_state"])
+                    self._ensure_controller(str(sig["mode"]))
+                    if run_state in ("finished", "aborted"):
+                        self.result.end_reason = f"plant {run_state}"
+                        return self.result
+        finally:
+            if self.controller is not None:
+                self.controller.close()
+                self.result.records = list(self.controller.records)
+                self.result.plans = list(self.controller.plans)
+                self.result.first_plan = self.controller.first_plan
+            self.result.bus = self.nb.stats()
+            try:
+                if self.controller is not None:
+                    self._send_status("stopped")
+            except Exception:  # noqa: BLE001 - the bus may be gone already
+                log.debug("could not send the final ECU_STATUS", exc_info=True)
+
+
+def run_ecu(bus_config: dict, settings: EcuSettings = EcuSettings(), recorder=None) -> EcuResult:
+    """Open the bus, run the ECU until the plant finishes, close the bus."""
+    planner = MotionPlanner(settings.controller.planner, settings.controller.solver)
+    node_bus = NodeBus(open_bus(bus_config), "ECU")
+    try:
+        return EcuNode(node_bus, settings, planner=planner, recorder=recorder).run()
+    finally:
+        node_bus.close()

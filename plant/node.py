@@ -1,0 +1,398 @@
+"""The plant node: the vehicle and its world on the bus.
+
+Each tick k (1 ms): the perception frames when due (ENV_OBSTACLE and one ENV_ROAD segment every
+20 ms), then PLANT_STATE(k); then the command that answers k is applied (zero-order hold) and
+the world integrates k -> k + 1.
+
+- lockstep: the plant waits for the ECU_COMMAND answering tick k before integrating it;
+  deterministic, as fast as the two processes allow.
+- realtime: the plant ticks on absolute 1 ms deadlines of the monotonic clock and never waits;
+  a command answering k that has not arrived by the deadline of k + 1 is late (counted), and
+  the last valid command is held.
+
+Fallback (documented contract): when no valid command arrives for ``fallback_after_ms`` of
+simulated time (real time), or the ECU stops answering in lockstep, the plant engages its own
+emergency braking: steering rate 0 (the wheel is held where it is) and each wheel braked with
+``FALLBACK_BRAKE_SHARE`` of mux_i Fz_i Re (its current load), straight-line braking below the
+locking limit. It finishes the run and writes its summary either way.
+
+Before the scenario clock starts, the plant announces itself (PLANT_STATUS waiting_for_ecu)
+with the road and the obstacle, and waits for the ECU's ECU_STATUS ready.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bus_tools.bus import describe, open_bus
+from bus_tools.errors import NodeError
+from bus_tools.node_bus import NodeBus
+
+from .scenario import Scenario
+from .world import World
+
+log = logging.getLogger(__name__)
+
+PLANT_TRACE_FIELDS = (
+    "tick", "time_s", "s", "e", "dpsi", "vx", "vy", "r", "delta",
+    "omega_1", "omega_2", "omega_3", "omega_4", "alpha_1", "alpha_2", "alpha_3", "alpha_4",
+    "Fz_1", "Fz_2", "Fz_3", "Fz_4", "vx_dot", "vy_dot",
+    "steer_rate", "T_1", "T_2", "T_3", "T_4", "obstacle_edge", "latency_us", "command_age_ticks",
+)
+PERCEPTION_PERIOD_TICKS = 20
+STATUS_PERIOD_TICKS = 100
+FALLBACK_BRAKE_SHARE = 0.8
+_MUX = (1.1959, 1.1959, 1.2027, 1.2027)
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """How the plant node runs."""
+
+    mode: str = "lockstep"
+    """``lockstep`` or ``realtime``."""
+    until_s_m: float | None = None
+    """End the run early when the car reaches this distance."""
+    wait_for_ecu_s: float = 120.0
+    """Give up when no ECU announces itself within this time."""
+    lockstep_wait_ms: float = 3000.0
+    """Lockstep: wall time to wait for the answer to one tick before counting a timeout."""
+    fallback_after_ms: float = 50.0
+    """Real time: no valid command for this much simulated time engages the fallback."""
+    announce_period_ms: float = 100.0
+    """Period of PLANT_STATUS and the environment frames before the run starts."""
+    max_ticks: int = 60_000
+    """Safety limit on the run's length (60 s simulated)."""
+    realtime_priority: int = 0
+    """Try SCHED_FIFO with this priority in real time (0: do not try)."""
+
+
+@dataclass
+class PlantResult:
+    summary: dict
+    trace_rows: list = field(default_factory=list)
+    plan_diagnostics: list = field(default_factory=list)
+    ecu_reference_rows: list = field(default_factory=list)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        if not self.trace_rows:
+            return {name: np.zeros(0) for name in PLANT_TRACE_FIELDS}
+        array = np.asarray(self.trace_rows, dtype=float)
+        return {name: array[:, i] for i, name in enumerate(PLANT_TRACE_FIELDS)}
+
+
+def _percentile(values, q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else 0.0
+
+
+class PlantNode:
+    def __init__(self, node_bus: NodeBus, scenario: Scenario, settings: PlantSettings,
+                 bus_config: dict | None = None, recorder=None) -> None:
+        if settings.mode not in ("lockstep", "realtime"):
+            raise NodeError(f"unknown mode {settings.mode!r}: expected lockstep or realtime")
+        self.nb = node_bus
+        self.scenario = scenario
+        self.settings = settings
+        self.bus_config = bus_config or {}
+        self.recorder = recorder
+        self.world = World(scenario)
+        self.trace_rows: list[tuple] = []
+        self.plan_diagnostics: list[dict] = []
+        self.reference_rows: list[tuple] = []
+        self.latencies_us: list[float] = []
+        self.jitter_us: list[float] = []
+        self.command_timeouts = 0
+        self.late_commands = 0
+        self.fallback: dict | None = None
+        self.ecu_state = "unknown"
+        self._sent_ns: dict[int, int] = {}
+        self._last_command: dict | None = None
+        self._last_command_tick = -1
+        self._road_index = 0
+        self._command_for_tick: int | None = None
+        self._latency_of_last = math.nan
+
+    # -- frames out ----------------------------------------------------------------------------
+    def _send_status(self, run_state: str) -> None:
+        self.nb.send("PLANT_STATUS", {"run_state": run_state, "fallback": int(bool(self.fallback)),
+                                      "mode": self.settings.mode, "tick": self.world.tick})
+
+    def _send_road_segment(self) -> None:
+        segments = self.scenario.curvature
+        i = self._road_index % len(segments)
+        self._road_index += 1
+        self.nb.send("ENV_ROAD", {
+            "segment_index": i, "segment_count": len(segments),
+            "from_s": max(segments[i].from_s_m, 0.0), "kappa": segments[i].kappa_per_m,
+            "emax_m": self.scenario.road_half_width_m, "emin_m": -self.scenario.road_half_width_m,
+            "end_s": self.scenario.end_s_m})
+
+    def _send_obstacle(self) -> None:
+        obs = self.world.observe_obstacle()
+        if obs is None:
+            self.nb.send("ENV_OBSTACLE", {"measured_tick": self.world.tick, "from_s": 0.0,
+                                          "to_s": 0.0, "edge": 0.0, "speed_mps": 0.0,
+                                          "present": 0})
+            return
+        self.nb.send("ENV_OBSTACLE", {"measured_tick": obs.measured_tick, "from_s": obs.from_s_m,
+                                      "to_s": obs.to_s_m, "edge": max(obs.edge_m, -10.0),
+                                      "speed_mps": obs.speed_mps, "present": 1})
+
+    def _send_environment(self) -> None:
+        self._send_obstacle()
+        self._send_road_segment()
+
+    def _send_state(self) -> None:
+        s = self.world.sample()
+        self.nb.send("PLANT_STATE", {
+            "tick": s.tick, "s": s.s, "e": s.e, "dpsi": s.dpsi, "vx": s.vx, "vy": s.vy,
+            "r": s.r, "delta": s.delta, "vx_dot": s.vx_dot, "vy_dot": s.vy_dot,
+            "omega_1": s.omega[0], "omega_2": s.omega[1], "omega_3": s.omega[2],
+            "omega_4": s.omega[3], "alpha_1": s.alpha[0], "alpha_2": s.alpha[1],
+            "alpha_3": s.alpha[2], "alpha_4": s.alpha[3], "Fz_1": s.fz[0], "Fz_2": s.fz[1],
+            "Fz_3": s.fz[2], "Fz_4": s.fz[3]})
+        self._sent_ns[s.tick] = time.monotonic_ns()
+        self._sent_ns.pop(s.tick - 5000, None)
+
+    # -- frames in -----------------------------------------------------------------------------
+    def _handle(self, decoded) -> None:
+        name, sig = decoded.name, decoded.signals
+        if name == "ECU_COMMAND":
+            tick = int(sig["tick_answered"])
+            if tick > self.world.tick or tick <= self._last_command_tick:
+                # answers a tick not sent yet, or older than what is held: replay or confusion
+                self.nb.parser.count_rejection("stale_tick")
+                return
+            self._last_command = sig
+            self._last_command_tick = tick
+            sent = self._sent_ns.get(tick)
+            if sent is not None:
+                self._latency_of_last = (decoded.timestamp_ns - sent) * 1e-3
+                self.latencies_us.append(self._latency_of_last)
+        elif name == "ECU_PLAN_DIAG":
+            self.plan_diagnostics.append(dict(sig))
+        elif name == "ECU_REFERENCE":
+            self.reference_rows.append((self.world.tick, sig["theta_s"], sig["av"],
+                                        sig["a_perp"], sig["sigma"], sig["lambda"],
+                                        sig["Mz_des"]))
+        elif name == "ECU_STATUS":
+            self.ecu_state = str(sig["state"])
+
+    # -- actuation -----------------------------------------------------------------------------
+    def _engage_fallback(self, reason: str) -> None:
+        if self.fallback is None:
+            self.fallback = {"engaged": True, "tick": self.world.tick,
+                             "time_s": self.world.time_s,
+                             "s_m": float(self.world.sample().s), "reason": reason}
+            log.warning("fallback engaged at tick %d (s = %.2f m): %s", self.world.tick,
+                        self.fallback["s_m"], reason)
+
+    def _apply_command(self) -> None:
+        world = self.world
+        if self.fallback is not None:
+            fz = world.sample().fz
+            torques = [-FALLBACK_BRAKE_SHARE * _MUX[i] * fz[i] * world.model.params.wheel_radius_m
+                       for i in range(4)]
+            world.apply(0.0, torques)
+            return
+        cmd = self._last_command
+        if cmd is None:
+            world.apply(0.0, (0.0, 0.0, 0.0, 0.0))
+            return
+        world.apply(cmd["steer_rate"], (cmd["brake_torque_1"], cmd["brake_torque_2"],
+                                        cmd["brake_torque_3"], cmd["brake_torque_4"]))
+
+    def _record_tick(self) -> None:
+        s = self.world.sample()
+        u = self.world.u
+        obs = self.world.observe_obstacle()
+        self.trace_rows.append((
+            s.tick, self.world.time_s, s.s, s.e, s.dpsi, s.vx, s.vy, s.r, s.delta, *s.omega,
+            *s.alpha, *s.fz, s.vx_dot, s.vy_dot, u[0], u[1], u[2], u[3], u[4],
+            obs.edge_m if obs else math.nan,
+            self._latency_of_last if self._last_command_tick == s.tick else math.nan,
+            s.tick - self._last_command_tick))
+        if self.recorder is not None:
+            self.recorder.on_plant_tick(self)
+
+    # -- phases --------------------------------------------------------------------------------
+    def _wait_for_ecu(self) -> None:
+        st = self.settings
+        start = time.monotonic_ns()
+        next_announce = start
+        while True:
+            now = time.monotonic_ns()
+            if now >= next_announce:
+                self._send_status("waiting_for_ecu")
+                for _ in range(len(self.scenario.curvature)):
+                    self._send_road_segment()
+                self._send_obstacle()
+                next_announce = now + int(st.announce_period_ms * 1e6)
+            if now - start > st.wait_for_ecu_s * 1e9:
+                raise NodeError(f"no ECU announced itself within {st.wait_for_ecu_s:g} s on "
+                                f"{describe(self.bus_config)}: expected ECU_STATUS frames from "
+                                "a `moose-hil ecu` node")
+            for decoded in self.nb.recv_until(min(next_announce, now + 20_000_000)):
+                self._handle(decoded)
+                if decoded.name == "ECU_STATUS" and self.ecu_state in ("ready", "running"):
+                    # the ECU must have the road before the clock starts: send it once more
+                    self._send_status("running")
+                    for _ in range(len(self.scenario.curvature)):
+                        self._send_road_segment()
+                    return
+
+    def _lockstep_tick(self) -> None:
+        world = self.world
+        if world.tick % PERCEPTION_PERIOD_TICKS == 0:
+            self._send_environment()
+        if world.tick % STATUS_PERIOD_TICKS == 0:
+            self._send_status("running")
+        self._send_state()
+        if self.fallback is None:
+            deadline = time.monotonic_ns() + int(self.settings.lockstep_wait_ms * 1e6)
+            answered = False
+            for decoded in self.nb.recv_until(deadline):
+                self._handle(decoded)
+                if self._last_command_tick == world.tick:
+                    answered = True
+                    break
+            if not answered:
+                self.command_timeouts += 1
+                self._engage_fallback(f"no ECU_COMMAND answered tick {world.tick} within "
+                                      f"{self.settings.lockstep_wait_ms:g} ms (lockstep)")
+        self._apply_command()
+        self._record_tick()
+        world.advance()
+
+    def _realtime_loop(self) -> None:
+        world = self.world
+        tick_ns = world.tick_ns
+        start = time.monotonic_ns()
+        fallback_ticks = int(self.settings.fallback_after_ms * 1e6 / tick_ns)
+        while not world.finished(self.settings.until_s_m) and world.tick < self.settings.max_ticks:
+            k = world.tick
+            deadline = start + k * tick_ns
+            now = time.monotonic_ns()
+            if now < deadline:  # absolute deadlines: no drift however long a tick took
+                for decoded in self.nb.recv_until(deadline):
+                    self._handle(decoded)
+            self.jitter_us.append((time.monotonic_ns() - deadline) * 1e-3)
+            if k % PERCEPTION_PERIOD_TICKS == 0:
+                self._send_environment()
+            if k % STATUS_PERIOD_TICKS == 0:
+                self._send_status("running")
+            self._send_state()
+            # take what arrived meanwhile, up to the next deadline minus the integration time
+            for decoded in self.nb.recv_until(deadline + tick_ns - 150_000):
+                self._handle(decoded)
+                if self._last_command_tick == k:
+                    break
+            if k > 0 and self._last_command_tick < k:
+                self.late_commands += 1
+            if self.fallback is None and k - self._last_command_tick > fallback_ticks and k > \
+                    fallback_ticks:
+                self.command_timeouts += 1
+                self._engage_fallback(f"no valid ECU_COMMAND for {k - self._last_command_tick} "
+                                      f"ticks (> {self.settings.fallback_after_ms:g} ms)")
+            self._apply_command()
+            self._record_tick()
+            world.advance()
+
+    def _try_realtime_priority(self) -> None:
+        prio = self.settings.realtime_priority
+        if prio <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            log.info("plant runs with SCHED_FIFO priority %d", prio)
+        except (PermissionError, OSError, AttributeError) as exc:
+            log.info("SCHED_FIFO not permitted (%s): running with normal scheduling", exc)
+
+    def run(self) -> PlantResult:
+        wall_start = time.perf_counter()
+        status = "aborted"
+        error: str | None = None
+        try:
+            self._wait_for_ecu()
+            run_start = time.perf_counter()
+            if self.settings.mode == "realtime":
+                self._try_realtime_priority()
+                self._realtime_loop()
+            else:
+                while not self.world.finished(self.settings.until_s_m) and \
+                        self.world.tick < self.settings.max_ticks:
+                    self._lockstep_tick()
+            status = "finished"
+            run_wall = time.perf_counter() - run_start
+        except KeyboardInterrupt:
+            error = "interrupted"
+            run_wall = time.perf_counter() - wall_start
+            raise
+        except Exception as exc:
+            error = str(exc)
+            run_wall = time.perf_counter() - wall_start
+            raise
+        finally:
+            try:
+                for _ in range(3):
+                    self._send_status(status)
+            except Exception:  # noqa: BLE001 - the bus may be the thing that failed
+                log.debug("could not send the final PLANT_STATUS", exc_info=True)
+            self.result = PlantResult(self._summary(status, error, time.perf_counter() - wall_start,
+                                                    run_wall),
+                                      self.trace_rows, self.plan_diagnostics,
+                                      self.reference_rows)
+        return self.result
+
+    def _summary(self, status: str, error: str | None, wall_s: float, run_wall_s: float) -> dict:
+        plans = self.plan_diagnostics
+        solve = [p["solve_ms"] for p in plans if str(p["status"]) != "late"]
+        lat = self.latencies_us
+        judge = self.world.judge.result()
+        summary = {
+            "scenario": self.scenario.name, "mode": self.settings.mode,
+            "interface": str(self.bus_config.get("interface", "?")),
+            "channel": str(self.bus_config.get("channel", "?")),
+            **judge,
+            "plans": {"count": len(plans),
+                      "solve_ms_median": float(statistics.median(solve)) if solve else 0.0,
+                      "solve_ms_max": float(max(solve)) if solve else 0.0,
+                      "missed": int(sum(1 for p in plans if int(p["missed"]))),
+                      "failed": int(sum(1 for p in plans
+                                        if str(p["status"]) not in ("solved", "late")))},
+            "bus": {**self.nb.stats(), "command_timeouts": self.command_timeouts,
+                    "late_commands": self.late_commands,
+                    "latency_us_p50": _percentile(lat, 50), "latency_us_p99": _percentile(lat, 99),
+                    "latency_samples": len(lat)},
+            "ticks": self.world.tick,
+            "sim_time_s": self.world.time_s, "wall_time_s": wall_s,
+            "realtime_factor": self.world.time_s / run_wall_s if run_wall_s > 0 else 0.0,
+            "fallback_engaged": self.fallback is not None,
+            "fallback": self.fallback,
+            "end_reason": self.world.end_reason or ("max_ticks" if status == "finished" else
+                                                    (error or status)),
+            "status": status, "ecu_state": self.ecu_state,
+        }
+        if self.jitter_us:
+            summary["bus"]["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)
+            summary["bus"]["tick_jitter_us_p99"] = _percentile(self.jitter_us, 99)
+        if error:
+            summary["error"] = error
+        return summary
+
+
+def run_plant(bus_config: dict, scenario: Scenario, settings: PlantSettings, recorder=None
+              ) -> PlantResult:
+    node_bus = NodeBus(open_bus(bus_config), "PLANT")
+    node = PlantNode(node_bus, scenario, settings, bus_config, recorder=recorder)
+    try:
+        return node.run()
+    finally:
+        node_bus.close()
