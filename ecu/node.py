@@ -49,7 +49,11 @@ class EcuSettings:
     controller: ControllerSettings = ControllerSettings()
     """Planner, follower and solver settings (the mode's synchronous flag is set from the bus)."""
     state_timeout_ms: float = 100.0
-    """No valid PLANT_STATE for this long (wall time) while running: safe state."""
+    """Real time: no valid PLANT_STATE for this long (wall time, counted from the ECU's last
+    answer) while running: safe state."""
+    lockstep_state_timeout_ms: float = 2000.0
+    """Lockstep: the same, more lenient (nothing runs on the wall clock; a slow machine or VM
+    only slows the exchange down)."""
     wait_for_plant_s: float = 120.0
     """Give up when no plant starts within this time."""
     plant_gone_s: float = 5.0
@@ -226,6 +230,7 @@ class EcuNode:
         running = False
         last_state_ns = None
         last_any_ns = start
+        state_timeout_ms = st.lockstep_state_timeout_ms
         try:
             while True:
                 now = time.monotonic_ns()
@@ -239,12 +244,12 @@ class EcuNode:
                                         "`moose-hil plant` node")
                     timeout = max((next_announce - now) * 1e-9, 0.0)
                 else:
-                    timeout = st.state_timeout_ms * 1e-3
+                    timeout = state_timeout_ms * 1e-3
                 decoded = self.nb.recv(min(timeout, 0.05) if not running else timeout)
                 now = time.monotonic_ns()
                 if decoded is None:
                     if running and last_state_ns is not None and not self.result.safe_state and \
-                            now - last_state_ns > st.state_timeout_ms * 1e6:
+                            now - last_state_ns > state_timeout_ms * 1e6:
                         log.warning("no valid PLANT_STATE for %.0f ms: safe state (commands "
                                     "stopped)", (now - last_state_ns) * 1e-6)
                         self.result.safe_state = True
@@ -259,8 +264,9 @@ class EcuNode:
                     if self.result.safe_state:
                         continue  # stays safe: a lost plant does not get control back mid-run
                     running = True
-                    last_state_ns = now
                     self._on_state(sig)
+                    # counted from our answer: our own solve time is not the plant's silence
+                    last_state_ns = time.monotonic_ns()
                 elif name == "ENV_ROAD":
                     self._on_road(sig)
                 elif name == "ENV_OBSTACLE":
@@ -268,6 +274,8 @@ class EcuNode:
                 elif name == "PLANT_STATUS":
                     run_state = str(sig["run_state"])
                     self._ensure_controller(str(sig["mode"]))
+                    state_timeout_ms = (st.state_timeout_ms if self.result.mode == "realtime"
+                                        else st.lockstep_state_timeout_ms)
                     if run_state in ("finished", "aborted"):
                         self.result.end_reason = f"plant {run_state}"
                         return self.result
