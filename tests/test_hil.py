@@ -1,0 +1,112 @@
+"""The HIL: ECU and plant as bus nodes. The same checks on python-can's in-process virtual bus
+(threads) and, between two processes, on udp_multicast inside a private network namespace."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from bus_tools.bus import resolve_bus_config
+from bus_tools.closed_loop import run_closed_loop
+from bus_tools.netns import can_unshare, private_netns_command
+from ecu.node import EcuSettings, run_ecu
+from plant.node import PlantSettings, run_plant
+from plant.scenario import BUILTIN_SCENARIOS
+
+MOOSE = str(Path(sys.executable).with_name("moose-hil"))
+needs_netns = pytest.mark.skipif(not can_unshare(),
+                                 reason="no private network namespace (needs root and unshare -n)")
+
+
+@pytest.fixture(scope="module")
+def in_process():
+    return {name: run_closed_loop(BUILTIN_SCENARIOS[name]).summary for name in BUILTIN_SCENARIOS}
+
+
+def run_on_virtual_bus(name: str, channel: str) -> dict:
+    config = resolve_bus_config("virtual", channel)
+    ecu_result = {}
+    thread = threading.Thread(target=lambda: ecu_result.setdefault("r", run_ecu(config)),
+                              daemon=True)
+    thread.start()
+    result = run_plant(config, BUILTIN_SCENARIOS[name], PlantSettings(mode="lockstep"))
+    thread.join(20)
+    assert not thread.is_alive()
+    return result.summary
+
+
+def run_cross_process(tmp_path: Path, name: str, mode: str = "lockstep", *extra: str) -> dict:
+    summary = tmp_path / f"{name}-{mode}.json"
+    cmd = private_netns_command([MOOSE, "run", "--interface", "udp_multicast", "--scenario",
+                                 name, "--mode", mode, "--summary", str(summary), *extra])
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    return json.loads(summary.read_text())
+
+
+def check_agrees(bus_summary: dict, reference: dict) -> None:
+    # encoding on the bus must not change the manoeuvre (issue 4: within 0.5 km/h)
+    assert bus_summary["v_at_obstacle_kmh"] == pytest.approx(reference["v_at_obstacle_kmh"],
+                                                             abs=0.5)
+    assert bus_summary["min_obstacle_clearance_m"] == pytest.approx(
+        reference["min_obstacle_clearance_m"], abs=0.05)
+    assert not bus_summary["collision"] and not bus_summary["off_road"]
+    assert bus_summary["bus"]["rejected"] == 0
+    assert bus_summary["bus"]["command_timeouts"] == 0
+    assert not bus_summary["fallback_engaged"]
+    # the run ends near standstill: quantisation may move that end by one replanning step
+    assert abs(bus_summary["plans"]["count"] - reference["plans"]["count"]) <= 1
+
+
+class TestVirtualBus:
+    def test_straight_lockstep_agrees_with_in_process(self, in_process):
+        summary = run_on_virtual_bus("straight", "hil-straight")
+        check_agrees(summary, in_process["straight"])
+        assert summary["interface"] == "virtual"
+
+
+@needs_netns
+class TestUdpMulticastTwoProcesses:
+    @pytest.mark.parametrize("name", list(BUILTIN_SCENARIOS))
+    def test_lockstep_agrees_with_in_process(self, tmp_path, in_process, name):
+        summary = run_cross_process(tmp_path, name)
+        check_agrees(summary, in_process[name])
+        assert summary["interface"] == "udp_multicast"
+        assert summary["processes"] == {"plant_exit": 0, "ecu_exit": 0}
+        # the contract of DESIGN.md
+        for key in ("scenario", "mode", "interface", "channel", "v_at_obstacle_kmh",
+                    "min_obstacle_clearance_m", "max_abs_e_m", "collision", "off_road",
+                    "final_speed_kmh", "max_body_slip_deg", "sim_time_s", "wall_time_s"):
+            assert key in summary
+        for key in ("count", "solve_ms_median", "solve_ms_max", "missed"):
+            assert key in summary["plans"]
+        for key in ("frames_sent", "frames_received", "rejected", "command_timeouts",
+                    "latency_us_p50", "latency_us_p99"):
+            assert key in summary["bus"]
+
+    def test_moving_realtime_is_safe(self, tmp_path):
+        summary = run_cross_process(tmp_path, "moving", "realtime")
+        assert summary["mode"] == "realtime"
+        assert not summary["collision"] and not summary["off_road"]
+        assert summary["min_obstacle_clearance_m"] >= 0.0
+        assert summary["plans"]["count"] >= 10
+        assert summary["bus"]["latency_samples"] > 0.9 * summary["ticks"]
+
+    def test_candump_log_decodes_with_cantools(self, tmp_path):
+        log = tmp_path / "run.log"
+        summary = run_cross_process(tmp_path, "straight", "lockstep", "--until-s", "6",
+                                    "--candump", str(log))
+        proc = subprocess.run([sys.executable, "-m", "cantools", "decode",
+                               str(Path(__file__).resolve().parents[1] / "dbc" / "moose_hil.dbc")],
+                              stdin=log.open(), capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0
+        lines = log.read_text().splitlines()
+        decoded = [l for l in proc.stdout.splitlines() if l.endswith("::")]
+        assert len(decoded) == len(lines) > 2 * summary["ticks"]
+        assert "Unknown frame id" not in proc.stdout
+        assert proc.stdout.count("PLANT_STATE(") == summary["ticks"]
