@@ -49,7 +49,8 @@ def _add_recording_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_controller_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--planner-backend", default="ipopt", choices=("ipopt", "ipopt-tuned"),
+    parser.add_argument("--planner-backend", default="ipopt",
+                        choices=("ipopt", "ipopt-tuned", "fatrop"),
                         help="NLP back end (ipopt: the paper's plain IPOPT)")
     parser.add_argument("--predictive-obstacle", action="store_true",
                         help="plan with the obstacle edge where it will be (default: observed)")
@@ -167,6 +168,7 @@ def cmd_plant(args) -> int:
             if args.plan_diagnostics:
                 _write_json(args.plan_diagnostics, {"plans": result.plan_diagnostics})
         if recorder is not None:
+            recorder.finish(node)
             recorder.close()
     s = result.summary
     print(f"plant: {s['end_reason']}; v at obstacle {s['v_at_obstacle_kmh']:.1f} km/h, "
@@ -203,6 +205,7 @@ def cmd_ecu(args) -> int:
             from .plans_io import save_plans
             save_plans(args.plans, result)
         if recorder is not None:
+            recorder.finish(node)
             recorder.close()
     print(f"ecu: {result.end_reason}; {len(result.records)} plans; safe state "
           f"{result.safe_state}", file=sys.stderr)
@@ -496,6 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmark every real-time budget")
     bench.add_argument("--json", metavar="PATH", help="write the results (contract JSON)")
     bench.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    bench.add_argument("--backend", default="fatrop", choices=("ipopt", "ipopt-tuned", "fatrop"),
+                       help="planner back end measured against the Opti baseline")
     bench.set_defaults(func=cmd_bench)
     return parser
 

@@ -24,6 +24,8 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
+import os
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,6 +59,8 @@ class ControllerSettings:
     predictive_obstacle: bool = False
     """Move the observed obstacle edge to where it will be when the car gets there (off: the
     paper uses the observed position at planning time)."""
+    planner_thread_nice: int = 10
+    """Real time: the planner's worker thread runs this much nicer than the 1 kHz loop."""
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
 
@@ -97,6 +101,20 @@ def plan_is_usable(plan: Plan) -> bool:
     return plan.status in _NEAR_CONVERGED and plan.max_violation <= _FEASIBILITY_TOL
 
 
+def _lower_priority(nice: int) -> None:
+    """Run the planner thread at a lower priority than the 1 kHz loop (Linux: per-thread nice).
+
+    On a loaded machine the follower must not wait behind a solve: a late plan is covered by
+    the previous one, a late command is not covered by anything.
+    """
+    if nice <= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (OSError, AttributeError) as exc:  # not Linux, or not permitted
+        log.info("could not lower the planner thread's priority: %s", exc)
+
+
 class Controller:
     """Planner schedule plus follower. ``step`` is called on every state sample."""
 
@@ -116,7 +134,9 @@ class Controller:
         self._last_solved: Plan | None = None
         self._handed_over = False
         self._executor = (None if settings.synchronous else
-                          concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="planner"))
+                          concurrent.futures.ThreadPoolExecutor(
+                              1, thread_name_prefix="planner", initializer=_lower_priority,
+                              initargs=(settings.planner_thread_nice,)))
         self.last_output: FollowerOutput | None = None
         self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)
 

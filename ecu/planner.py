@@ -67,13 +67,22 @@ class PlannerParams:
         return self.horizon_m / self.n_intervals
 
 
+BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
+# fatrop stalls at its iteration limit on the raw objective (w ~ 1e3 per node, c_mu 1e10):
+# scaled by 1e-4 it converges (the reported objective is unscaled)
+FATROP_OBJECTIVE_SCALE = 1e-4
+
+
 @dataclass(frozen=True)
 class SolverSettings:
     """Which NLP back end solves (12), and how."""
 
     backend: str = "ipopt"
     """``ipopt``: plain IPOPT with its defaults (the paper's baseline, MUMPS instead of MA57);
-    ``ipopt-tuned``: IPOPT with tol 1e-6, adaptive barrier strategy and warm-start multipliers."""
+    ``ipopt-tuned``: IPOPT with tol 1e-6, adaptive barrier strategy and warm-start multipliers;
+    ``fatrop``: CasADi's structure-exploiting interior-point solver on the stage-wise layout."""
+    tol: float | None = None
+    """Convergence tolerance (None: the back end's choice, 1e-8 for fatrop)."""
     max_iter: int = 300
     """Iteration limit."""
     warm_start: bool = True
@@ -195,13 +204,24 @@ class MotionPlanner:
         n = p.n_intervals
         ds = p.ds_m
         g = p.gravity_mps2
-        xs = [ca.SX.sym(f"x{i}", N_X) for i in range(n + 1)]
+        backend = self.settings.backend
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown planner backend {backend!r}: expected one of "
+                             f"{', '.join(BACKENDS)}")
+        # fatrop needs the stage-wise layout [x0, u0, ..., xN] with every variable in a stage:
+        # mu becomes a 4th state with mu_{i+1} = mu_i (the same NLP, written stage by stage)
+        self._mu_per_stage = backend == "fatrop"
+        nxs = N_X + 1 if self._mu_per_stage else N_X
+        xs = [ca.SX.sym(f"x{i}", nxs) for i in range(n + 1)]
         us = [ca.SX.sym(f"u{i}", N_U) for i in range(n)]
-        mu = ca.SX.sym("mu")
+        mu_single = None if self._mu_per_stage else ca.SX.sym("mu")
         par_x0 = ca.SX.sym("x_start", N_X)  # only used by the (redundant) bounds, kept for clarity
         par_kappa = ca.SX.sym("kappa", n + 1)
         par_emin = ca.SX.sym("emin", n + 1)
         par_emax = ca.SX.sym("emax", n + 1)
+
+        def mu_of(i):
+            return xs[i][N_X] if self._mu_per_stage else mu_single
 
         objective = 0
         for i in range(n + 1):
@@ -209,15 +229,19 @@ class MotionPlanner:
             p_left = ca.fmax(e_i - par_emax[i] + p.e_margin_m, 0)              # (10a)
             p_right = ca.fmax(par_emin[i] - e_i + p.e_margin_m, 0)             # (10b)
             objective += w_i + p.c_e * p_left**2 + p.c_e * p_right**2
-        objective += p.c_mu * (mu - p.mu_hat) ** 2
+        objective += p.c_mu * (mu_of(0) - p.mu_hat) ** 2  # once, not inside the sum
 
-        constraints, lbg, ubg = [], [], []
+        constraints, lbg, ubg, equality = [], [], [], []
         for i in range(n):
-            de, dsig, dw = particle_rhs(p, xs[i], us[i], par_kappa[i])
-            constraints.append(xs[i + 1] - xs[i] - ds * ca.vertcat(de, dsig, dw))   # (12b)
-            lbg += [0.0] * N_X
-            ubg += [0.0] * N_X
-            av, a_perp = us[i][0], us[i][1]
+            de, dsig, dw = particle_rhs(p, xs[i][:N_X], us[i], par_kappa[i])
+            gap = xs[i + 1][:N_X] - xs[i][:N_X] - ds * ca.vertcat(de, dsig, dw)      # (12b)
+            if self._mu_per_stage:
+                gap = ca.vertcat(gap, xs[i + 1][N_X] - xs[i][N_X])
+            constraints.append(gap)
+            lbg += [0.0] * nxs
+            ubg += [0.0] * nxs
+            equality += [True] * nxs
+            av, a_perp, mu = us[i][0], us[i][1], mu_of(i)
             root = ca.sqrt(ca.fmax((mu * g) ** 2 - (p.k * a_perp) ** 2, 1e-9))
             constraints.append(ca.vertcat(
                 av - root,                 # (12d) <= 0
@@ -228,38 +252,45 @@ class MotionPlanner:
             ))
             lbg += [-ca.inf, 0.0, 0.0, -ca.inf, 0.0]
             ubg += [0.0, ca.inf, ca.inf, 0.0, ca.inf]
+            equality += [False] * 5
 
-        # stage-wise layout [x0, u0, x1, u1, ..., xN, mu]
         blocks = []
         for i in range(n):
             blocks += [xs[i], us[i]]
-        blocks += [xs[n], mu]
+        blocks += [xs[n]] if self._mu_per_stage else [xs[n], mu_single]
         z = ca.vertcat(*blocks)
         params_vec = ca.vertcat(par_x0, par_kappa, par_emin, par_emax)
-        nlp = {"x": z, "f": objective, "g": ca.vertcat(*constraints), "p": params_vec}
+        self._objective_scale = FATROP_OBJECTIVE_SCALE if self._mu_per_stage else 1.0
+        nlp = {"x": z, "f": objective * self._objective_scale, "g": ca.vertcat(*constraints),
+               "p": params_vec}
         self._nz = z.numel()
         self._lbg = np.array(lbg)
         self._ubg = np.array(ubg)
+        self._g_per_stage = nxs + 5
         self.objective_function = ca.Function("objective", [z, params_vec], [objective])
-        self.solver = ca.nlpsol("motion_planner", "ipopt", nlp, self._solver_options())
+        plugin = "fatrop" if self._mu_per_stage else "ipopt"
+        self.solver = ca.nlpsol("motion_planner", plugin, nlp, self._solver_options(equality))
         # indices into z
-        stride = N_X + N_U
-        self._ix = np.array([[i * stride + j for j in range(N_X)] for i in range(n + 1)])
-        self._iu = np.array([[i * stride + N_X + j for j in range(N_U)] for i in range(n)])
-        self._imu = self._nz - 1
+        stride = nxs + N_U
+        self._ix_all = np.array([[i * stride + j for j in range(nxs)] for i in range(n + 1)])
+        self._ix = self._ix_all[:, :N_X]
+        self._iu = np.array([[i * stride + nxs + j for j in range(N_U)] for i in range(n)])
+        self._imu = self._ix_all[:, N_X] if self._mu_per_stage else np.array([self._nz - 1])
 
-    def _solver_options(self) -> dict:
+    def _solver_options(self, equality: list[bool]) -> dict:
         st = self.settings
+        if st.backend == "fatrop":
+            return {"structure_detection": "auto", "equality": equality, "expand": True,
+                    "print_time": False, "error_on_fail": False,
+                    "fatrop": {"print_level": 0, "tol": st.tol if st.tol else 1e-8,
+                               "mu_init": 1e-3, "max_iter": st.max_iter}}
         ipopt = {"print_level": 0, "max_iter": st.max_iter, "sb": "yes",
                  "linear_solver": "mumps"}
         if st.backend == "ipopt-tuned":
-            ipopt.update({"tol": 1e-6, "mu_strategy": "adaptive"})
+            ipopt.update({"tol": st.tol if st.tol else 1e-6, "mu_strategy": "adaptive"})
             if st.warm_start:
                 ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                               "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
-        elif st.backend != "ipopt":
-            raise ValueError(f"unknown planner backend {st.backend!r}: expected 'ipopt' or "
-                             f"'ipopt-tuned'")
         return {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
 
     # -- one plan ------------------------------------------------------------------------------
@@ -281,8 +312,8 @@ class MotionPlanner:
         old_s = previous.s_nodes
         new_s = self.node_positions(start_s_m)
         out = np.array(vector, dtype=float)
-        for j in range(N_X):
-            out[self._ix[:, j]] = np.interp(new_s, old_s, vector[self._ix[:, j]])
+        for j in range(self._ix_all.shape[1]):
+            out[self._ix_all[:, j]] = np.interp(new_s, old_s, vector[self._ix_all[:, j]])
         mid_old = old_s[:-1]
         mid_new = new_s[:-1]
         for j in range(N_U):
@@ -291,7 +322,7 @@ class MotionPlanner:
 
     def _shifted_g(self, previous: Plan, start_s_m: float) -> np.ndarray:
         n = self.params.n_intervals
-        per = N_X + 5
+        per = self._g_per_stage
         lam = previous.lam_g.reshape(n, per)
         old_mid = previous.s_nodes[:-1]
         new_mid = self.node_positions(start_s_m)[:-1]
@@ -329,7 +360,7 @@ class MotionPlanner:
             x0 = self._shifted(previous, start_s_m, previous.primal)
             x0[self._ix[0]] = start_state
             args["x0"] = np.clip(x0, lbx, ubx)
-            if previous.lam_x is not None:
+            if previous.lam_x is not None and not self._mu_per_stage:
                 args["lam_x0"] = self._shifted(previous, start_s_m, previous.lam_x)
                 args["lam_g0"] = self._shifted_g(previous, start_s_m)
         else:
@@ -347,11 +378,17 @@ class MotionPlanner:
                         float(np.max(np.maximum(lbx - z, 0.0), initial=0.0)),
                         float(np.max(np.maximum(z - ubx, 0.0), initial=0.0)))
         success = bool(stats.get("success", False))
+        if self._mu_per_stage:
+            # fatrop's CasADi interface reports success False with an integer status even on
+            # converged runs: judge by feasibility and the iteration limit instead
+            iterations = int(stats.get("iter_count", 0))
+            success = violation <= 1e-6 and iterations < self.settings.max_iter
+            status = "Solve_Succeeded" if success else f"fatrop_status_{status}"
         plan = Plan(
             plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
             e=z[self._ix[:, 0]], sigma=z[self._ix[:, 1]], w=z[self._ix[:, 2]],
-            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]], mu=float(z[self._imu]),
-            objective=float(sol["f"]), status=status, success=success,
+            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]], mu=float(z[self._imu[0]]),
+            objective=float(sol["f"]) / self._objective_scale, status=status, success=success,
             iterations=int(stats.get("iter_count", -1)), solve_s=solve_s,
             max_violation=violation,
             start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax), primal=z,

@@ -240,6 +240,12 @@ class PlantModel:
             evs[substeps] = (buffer, evaluate)  # keep the buffer alive with its evaluator
         return evs[substeps][1]
 
+    def prepare(self) -> None:
+        """Build every sub-step variant now: building one takes tens of milliseconds, which a
+        real-time loop must not spend when the speed first crosses a threshold."""
+        for n in ([self.fixed_substeps] if self.fixed_substeps else SUBSTEP_CHOICES):
+            self._evaluator(n)
+
     def tick(self, x: np.ndarray, u: np.ndarray, kappa: float, dt_s: float
              ) -> tuple[np.ndarray, np.ndarray]:
         """One tick of ``dt_s`` seconds under the held input ``u``; returns new arrays."""

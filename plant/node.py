@@ -103,6 +103,7 @@ class PlantNode:
         self.bus_config = bus_config or {}
         self.recorder = recorder
         self.world = World(scenario)
+        self.world.model.prepare()
         self.trace_rows: list[tuple] = []
         self.plan_diagnostics: list[dict] = []
         self.reference_rows: list[tuple] = []

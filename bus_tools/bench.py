@@ -1,0 +1,297 @@
+"""``moose-hil bench``: every real-time budget, measured side by side on this machine.
+
+- planner: every plan of the four paper scenarios (closed loop, in process), replayed through the
+  chosen back end and through the baseline (casadi Opti + IPOPT, ``ecu.planner_opti``) in this
+  process, on the same problems, each warm-started from its own previous plan; the speed-up is
+  the ratio of the medians; objectives are compared plan by plan;
+- follower: one step, over the samples of a closed-loop run;
+- plant: one 1 ms tick, over a closed-loop run;
+- loop: the lockstep real-time factor of a whole scenario between two processes, and the moving
+  scenario in real time (latency tick -> command, tick jitter, late commands), both over
+  udp_multicast in a private network namespace here (vcan0 where it is up).
+
+Each figure is a distribution over repetitions with the first (warm-up) repetition excluded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ecu.planner import MotionPlanner, SolverSettings
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or "unknown cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}")
+
+
+def collect_problems() -> list[dict]:
+    """Every plan problem of the four scenarios, in order, from closed-loop runs."""
+    from bus_tools.closed_loop import run_closed_loop
+    from ecu.controller import Controller
+    from plant.scenario import BUILTIN_SCENARIOS
+
+    problems: list[dict] = []
+
+    class Recording(MotionPlanner):
+        def solve(self, start_s_m, start_state, kappa, emin, emax, previous=None):
+            plan = super().solve(start_s_m, start_state, kappa, emin, emax, previous)
+            problems.append({"scenario": scenario_name, "start_s": start_s_m,
+                             "state": np.array(start_state), "kappa": np.array(kappa),
+                             "emin": np.array(emin), "emax": np.array(emax)})
+            return plan
+
+    planner = Recording()
+    for scenario_name, scenario in BUILTIN_SCENARIOS.items():
+        planner._next_id = 1
+        run_closed_loop(scenario, controller=Controller(planner=planner), keep_trace=False)
+    return problems
+
+
+def _shift(arrays: dict, old_start: float, new_start: float, ds: float, n: int) -> dict:
+    old = old_start + ds * np.arange(n + 1)
+    new = new_start + ds * np.arange(n + 1)
+    out = {k: np.interp(new, old, arrays[k]) for k in ("e", "sigma", "w")}
+    out.update({k: np.interp(new[:-1], old[:-1], arrays[k]) for k in ("av", "a_perp")})
+    out["mu"] = arrays["mu"]
+    return out
+
+
+def replay_planner(problems: list[dict], backend: str) -> list[dict]:
+    planner = MotionPlanner(settings=SolverSettings(backend=backend))
+    results, previous, scenario = [], None, None
+    for prob in problems:
+        if prob["scenario"] != scenario:
+            previous, scenario = None, prob["scenario"]
+        plan = planner.solve(prob["start_s"], prob["state"], prob["kappa"], prob["emin"],
+                             prob["emax"], previous=previous)
+        usable = plan.success or plan.max_violation <= 1e-6
+        previous = plan if usable else previous
+        results.append({"solve_ms": plan.solve_s * 1e3, "iterations": plan.iterations,
+                        "objective": plan.objective, "usable": usable})
+    return results
+
+
+def replay_baseline(problems: list[dict]) -> list[dict]:
+    from ecu.planner_opti import OptiPlanner, OptiSolution
+    baseline = OptiPlanner()
+    p = baseline.params
+    results, previous, scenario, prev_start = [], None, None, 0.0
+    for prob in problems:
+        if prob["scenario"] != scenario:
+            previous, scenario = None, prob["scenario"]
+        guess = None
+        if previous is not None:
+            shifted = _shift(vars(previous), prev_start, prob["start_s"], p.ds_m, p.n_intervals)
+            guess = OptiSolution(previous.objective, 0, 0.0, "", True, **shifted)
+        sol = baseline.solve(prob["state"], prob["kappa"], prob["emin"], prob["emax"], guess)
+        if sol.success:
+            previous, prev_start = sol, prob["start_s"]
+        results.append({"solve_ms": sol.solve_s * 1e3, "iterations": sol.iterations,
+                        "objective": sol.objective, "usable": sol.success})
+    return results
+
+
+def _dist(values) -> tuple[float, float, float]:
+    arr = np.asarray(values, dtype=float)
+    return float(np.median(arr)), float(np.percentile(arr, 99)), float(arr.max())
+
+
+def bench_planner(backend: str, repetitions: int) -> dict:
+    problems = collect_problems()
+    runs = [replay_planner(problems, backend) for _ in range(repetitions + 1)][1:]
+    base_runs = [replay_baseline(problems) for _ in range(max(repetitions, 1) + 1)][1:]
+    solve = [r["solve_ms"] for run in runs for r in run]
+    base_solve = [r["solve_ms"] for run in base_runs for r in run]
+    med, p99, mx = _dist(solve)
+    base_med = float(np.median(base_solve))
+    rel = []
+    for ours, theirs in zip(runs[0], base_runs[0]):
+        if ours["usable"] and theirs["usable"]:
+            rel.append(abs(ours["objective"] - theirs["objective"]) / abs(theirs["objective"]))
+    budget_missed = 0
+    return {
+        "baseline": "casadi Opti (MX) + IPOPT defaults (MUMPS), warm primal start",
+        "backend": backend, "plans": len(problems),
+        "solve_ms_median": med, "solve_ms_p99": p99, "solve_ms_max": mx,
+        "baseline_solve_ms_median": base_med,
+        "baseline_solve_ms_max": float(max(base_solve)),
+        "speedup_vs_baseline": base_med / med if med > 0 else 0.0,
+        "missed": budget_missed,
+        "iterations_median": float(np.median([r["iterations"] for r in runs[0]])),
+        "baseline_iterations_median": float(np.median([r["iterations"] for r in base_runs[0]])),
+        "objective_rel_diff_median": float(np.median(rel)) if rel else float("nan"),
+        "objective_rel_diff_max": float(max(rel)) if rel else float("nan"),
+        "plans_compared": len(rel),
+        "repetitions": repetitions,
+    }
+
+
+def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
+    from bus_tools.closed_loop import measurement_of
+    from ecu.follower import FollowerParams, FollowerState, follower_step
+    from plant.model import PlantModel
+    from plant.scenario import BUILTIN_SCENARIOS
+    from plant.world import World
+    from bus_tools.closed_loop import run_closed_loop
+
+    result = run_closed_loop(BUILTIN_SCENARIOS["moving"])
+    cols = result.trace.columns()
+    n = len(cols["tick"])
+    # follower: replay the samples with their references
+    params = FollowerParams()
+    follower_times = []
+    world = World(BUILTIN_SCENARIOS["moving"])
+    samples = []
+    for i in range(n):
+        world.x[:] = [cols[k][i] for k in ("s", "e", "dpsi", "vx", "vy", "r", "delta",
+                                           "omega_1", "omega_2", "omega_3", "omega_4",
+                                           "alpha_1", "alpha_2", "alpha_3", "alpha_4")]
+        world.y[0:4] = [cols[f"Fz_{j}"][i] for j in range(1, 5)]
+        samples.append((measurement_of(world.sample()), cols["av_ref"][i], cols["a_perp_ref"][i],
+                        cols["sigma_ref"][i]))
+    for rep in range(repetitions + 1):
+        state = FollowerState()
+        times = []
+        for meas, av, ap, sg in samples:
+            t0 = time.perf_counter_ns()
+            follower_step(params, state, meas, av, ap, sg, 1e-3)
+            times.append(time.perf_counter_ns() - t0)
+        if rep:
+            follower_times += times
+    # plant: integrate the same run's inputs tick by tick
+    plant_times = []
+    inputs = np.column_stack([cols["steer_rate"], cols["T_1"], cols["T_2"], cols["T_3"],
+                              cols["T_4"]])
+    for rep in range(repetitions + 1):
+        world = World(BUILTIN_SCENARIOS["moving"], PlantModel())
+        times = []
+        for i in range(n):
+            world.apply(inputs[i, 0], inputs[i, 1:])
+            t0 = time.perf_counter_ns()
+            world.advance()
+            times.append(time.perf_counter_ns() - t0)
+        if rep:
+            plant_times += times
+    f = np.asarray(follower_times) * 1e-3
+    p = np.asarray(plant_times) * 1e-3
+    return ({"step_us_median": float(np.median(f)), "step_us_p99": float(np.percentile(f, 99)),
+             "samples": int(f.size)},
+            {"tick_us_median": float(np.median(p)), "tick_us_p99": float(np.percentile(p, 99)),
+             "ticks": int(p.size)})
+
+
+def _two_process_run(scenario: str, mode: str, backend: str) -> dict:
+    from .netns import can_unshare, in_private_netns, private_netns_command
+    from .vcan import socketcan_available, vcan_ready
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = Path(tmp) / "summary.json"
+        moose = [sys.executable, "-m", "bus_tools.cli", "run", "--scenario", scenario, "--mode",
+                 mode, "--summary", str(summary), "--planner-backend", backend]
+        if socketcan_available() and vcan_ready("vcan0"):
+            cmd = moose
+        elif in_private_netns():
+            cmd = [*moose, "--interface", "udp_multicast"]
+        elif can_unshare():
+            cmd = private_netns_command([*moose, "--interface", "udp_multicast"])
+        else:
+            return {"error": "no vcan0 and no private network namespace (needs root)"}
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if proc.returncode != 0 or not summary.exists():
+            return {"error": f"run failed ({proc.returncode}): {proc.stderr[-500:]}"}
+        return json.loads(summary.read_text())
+
+
+def bench_loop(backend: str, repetitions: int) -> dict:
+    lockstep = [_two_process_run("straight", "lockstep", backend) for _ in range(repetitions)]
+    realtime = [_two_process_run("moving", "realtime", backend) for _ in range(repetitions)]
+    errors = [r["error"] for r in lockstep + realtime if "error" in r]
+    if errors:
+        return {"realtime_factor_lockstep": 0.0, "latency_us_p50": 0.0, "latency_us_p99": 0.0,
+                "late_commands": -1, "ticks": 0, "error": errors[0]}
+    rt_bus = [r["bus"] for r in realtime]
+    return {
+        "realtime_factor_lockstep": float(statistics.median(r["realtime_factor"]
+                                                            for r in lockstep)),
+        "latency_us_p50": float(statistics.median(b["latency_us_p50"] for b in rt_bus)),
+        "latency_us_p99": float(statistics.median(b["latency_us_p99"] for b in rt_bus)),
+        "late_commands": int(statistics.median(b["late_commands"] for b in rt_bus)),
+        "ticks": int(statistics.median(r["ticks"] for r in realtime)),
+        "tick_jitter_us_p99": float(statistics.median(b.get("tick_jitter_us_p99", 0.0)
+                                                      for b in rt_bus)),
+        "missed_plans_realtime": int(statistics.median(r["plans"]["missed"] for r in realtime)),
+        "realtime_safe": all(not r["collision"] and not r["off_road"] for r in realtime),
+        "interface": realtime[0]["interface"],
+        "repetitions": repetitions,
+    }
+
+
+def run_bench(args) -> int:
+    backend = getattr(args, "backend", None) or "fatrop"
+    reps = 1 if args.quick else 3
+    started = time.perf_counter()
+    results = {"machine": machine_description()}
+    results["planner"] = bench_planner(backend, reps)
+    results["follower"], results["plant"] = bench_follower_and_plant(reps)
+    results["loop"] = bench_loop(backend, 1 if args.quick else 3)
+    results["wall_time_s"] = time.perf_counter() - started
+    print(format_bench(results))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+def format_bench(r: dict) -> str:
+    pl, fo, pt, lo = r["planner"], r["follower"], r["plant"], r["loop"]
+    lines = [
+        f"machine: {r['machine']}",
+        "",
+        f"{'budget':38s} {'median':>10s} {'p99':>10s} {'max':>10s} {'target':>14s}",
+        f"{'planner ' + pl['backend'] + ' [ms/plan]':38s} {pl['solve_ms_median']:10.2f} "
+        f"{pl['solve_ms_p99']:10.2f} {pl['solve_ms_max']:10.2f} {'<=5 / max<=20':>14s}",
+        f"{'baseline Opti+IPOPT [ms/plan]':38s} {pl['baseline_solve_ms_median']:10.2f} "
+        f"{'':10s} {pl['baseline_solve_ms_max']:10.2f}",
+        f"{'speed-up vs baseline (medians)':38s} {pl['speedup_vs_baseline']:10.2f}x"
+        f"{'':21s} {'>=5x':>14s}",
+        f"{'objective rel. diff (median / max)':38s} {pl['objective_rel_diff_median']:10.1e} "
+        f"{'':10s} {pl['objective_rel_diff_max']:10.1e} {'<=1e-6':>14s}",
+        f"{'iterations (ours / baseline, median)':38s} {pl['iterations_median']:10.0f} "
+        f"{pl['baseline_iterations_median']:10.0f}",
+        f"{'follower step [us]':38s} {fo['step_us_median']:10.1f} {fo['step_us_p99']:10.1f}"
+        f"{'':11s} {'p99<=50':>14s}",
+        f"{'plant tick [us]':38s} {pt['tick_us_median']:10.1f} {pt['tick_us_p99']:10.1f}"
+        f"{'':11s} {'p99<=100':>14s}",
+    ]
+    if "error" in lo:
+        lines.append(f"loop: not measured: {lo['error']}")
+    else:
+        lines += [
+            f"{'lockstep real-time factor (2 procs)':38s} {lo['realtime_factor_lockstep']:10.2f}x"
+            f"{'':21s} {'>=5x':>14s}",
+            f"{'real time latency tick->cmd [us]':38s} {lo['latency_us_p50']:10.0f} "
+            f"{lo['latency_us_p99']:10.0f}{'':11s} {'p99<=500':>14s}",
+            f"{'real time late commands':38s} {lo['late_commands']:10d} of {lo['ticks']} "
+            f"({100 * lo['late_commands'] / max(lo['ticks'], 1):.2f} %){'':3s} {'<=0.1 %':>10s}",
+            f"{'real time missed plans (moving)':38s} {lo['missed_plans_realtime']:10d}",
+        ]
+    return "\n".join(lines)

@@ -1,0 +1,163 @@
+"""Each node's part of the run's Rerun recording.
+
+Both nodes open a recording stream with the same recording id (the launcher gives it), so the
+viewer, or ``rerun rrd merge`` of the two part files, shows one recording.
+
+When it logs, so that logging never disturbs the 1 kHz loop:
+- lockstep: a chunk of columns every ``chunk_ticks`` ticks, from the loop itself (nothing runs
+  on the wall clock there), so a node killed mid-run leaves everything up to its last chunk;
+- realtime: the rows are kept and logged when the run ends (a 100 ms chunk costs 4-8 ms of
+  Python, which the 1 ms deadlines cannot absorb); every exit path but SIGKILL still logs them.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import recording
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Segment:
+    from_s_m: float
+    kappa_per_m: float
+
+
+@dataclass(frozen=True)
+class _Obstacle:
+    from_s_m: float
+    to_s_m: float
+    edge_m: float
+    speed_mps: float
+    observed_time_s: float = 0.0
+
+    def edge_at(self, time_s: float) -> float:
+        return self.edge_m - self.speed_mps * (time_s - self.observed_time_s)
+
+
+@dataclass(frozen=True)
+class RoadView:
+    """The road and obstacle as the ECU learnt them from the bus, in the shape the recording's
+    scene code reads (the ECU never sees the scenario)."""
+
+    curvature: tuple
+    road_half_width_m: float
+    end_s_m: float
+    obstacle: _Obstacle | None
+    name: str = "from the bus"
+
+    def kappa_at(self, s_m: float) -> float:
+        starts = [c.from_s_m for c in self.curvature]
+        i = bisect.bisect_right(starts, s_m) - 1
+        return self.curvature[max(i, 0)].kappa_per_m
+
+
+def road_view(road, obstacle, end_s_m: float) -> RoadView:
+    segments = tuple(_Segment(s, k) for s, k in zip(road.segment_starts_m,
+                                                    road.segment_kappa_per_m))
+    obs = None if obstacle is None else _Obstacle(obstacle.from_s_m, obstacle.to_s_m,
+                                                  obstacle.edge_m, obstacle.speed_mps,
+                                                  obstacle.observed_time_s)
+    return RoadView(segments, road.emax_m, end_s_m, obs)
+
+
+def _columns(fields, rows) -> dict[str, np.ndarray]:
+    array = np.asarray(rows, dtype=float)
+    return {name: array[:, i] for i, name in enumerate(fields)}
+
+
+class NodeRecorder:
+    """Hooks the node loops call; everything is best effort and never raises into the loop."""
+
+    def __init__(self, part: str, recording_id: str, rrd_path=None, spawn: bool = False,
+                 connect_url: str | None = None, chunk_ticks: int = 100) -> None:
+        self.part = part
+        self.chunk_ticks = chunk_ticks
+        self.rec = recording.open_recording(recording_id, rrd_path=rrd_path, spawn=spawn,
+                                            connect_url=connect_url, part=part,
+                                            blueprint=(part == "plant"))
+        self.scenario = None
+        self._logged_rows = 0
+        self._plans_logged = 0
+        self._realtime = False
+        self.failed = False
+
+    # -- plant -----------------------------------------------------------------------------------
+    def start_plant(self, scenario) -> None:
+        self.scenario = scenario
+        self._guard(recording.send_default_blueprint, self.rec, scenario)
+        self._guard(recording.log_scene_static, self.rec, scenario)
+
+    def on_plant_tick(self, node) -> None:
+        self._realtime = node.settings.mode == "realtime"
+        if not self._realtime and len(node.trace_rows) - self._logged_rows >= self.chunk_ticks:
+            self._flush_plant(node)
+
+    def _flush_plant(self, node, final: bool = False) -> None:
+        from plant.node import PLANT_TRACE_FIELDS
+        rows = node.trace_rows[self._logged_rows:]
+        if not rows:
+            return
+        self._logged_rows = len(node.trace_rows)
+        cols = _columns(PLANT_TRACE_FIELDS, rows)
+        self._guard(recording.log_columns, self.rec, cols, applied_inputs=True)
+        self._guard(recording.log_scene_columns, self.rec, cols, self.scenario, final=final)
+
+    # -- ECU -------------------------------------------------------------------------------------
+    def on_ecu_step(self, node) -> None:
+        self._realtime = node.result.mode == "realtime"
+        if self._realtime:
+            return
+        if len(node.result.trace_rows) - self._logged_rows >= self.chunk_ticks:
+            self._flush_ecu(node)
+
+    def _flush_ecu(self, node, final: bool = False) -> None:
+        from ecu.node import ECU_TRACE_FIELDS
+        rows = node.result.trace_rows[self._logged_rows:]
+        if rows:
+            self._logged_rows = len(node.result.trace_rows)
+            self._guard(recording.log_columns, self.rec, _columns(ECU_TRACE_FIELDS, rows))
+        controller = node.controller
+        if controller is None or node._road is None:
+            return
+        view = road_view(node._road, node._obstacle, 50.0)
+        records = controller.records[self._plans_logged:]
+        plans = {p.plan_id: p for p in controller.plans}
+        trace = node.result.trace_rows
+        ticks_s = np.asarray([row[2] for row in trace]) if trace else np.zeros(0)
+        for record in records:
+            # the plan becomes active when the car reaches its start
+            i = int(np.searchsorted(ticks_s, record.start_s_m)) if len(ticks_s) else 0
+            time_s = trace[min(i, len(trace) - 1)][1] if trace else 0.0
+            plan = plans.get(record.plan_id)
+            if plan is not None and record.used:
+                self._guard(recording.log_plan, self.rec, plan, time_s, view,
+                            first=plan is controller.first_plan, record=record)
+            else:
+                self._guard(recording.log_plan_record, self.rec, record, time_s)
+        self._plans_logged = len(controller.records)
+
+    # -- end -------------------------------------------------------------------------------------
+    def finish(self, node) -> None:
+        if hasattr(node, "trace_rows"):
+            self._flush_plant(node, final=True)
+        else:
+            self._flush_ecu(node, final=True)
+
+    def close(self) -> None:
+        recording.close_recording(self.rec)
+
+    def _guard(self, fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Exception:  # noqa: BLE001 - a recording problem must never stop a node
+            if not self.failed:
+                log.exception("recording %s failed; the run goes on without it", self.part)
+            self.failed = True
+            return None
