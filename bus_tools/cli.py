@@ -144,11 +144,16 @@ def cmd_plant(args) -> int:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise CliError(str(exc)) from exc
+    from .faults import FaultInjector, parse_faults
+    faults = parse_faults(args.faults)
     config = _bus_config(args)
-    settings = PlantSettings(mode=args.mode, until_s_m=args.until_s,
-                             wait_for_ecu_s=args.wait_for_ecu_s,
-                             realtime_priority=args.rt_priority)
-    node_bus = NodeBus(open_bus(config), "PLANT")
+    settings = PlantSettings(
+        mode=args.mode, until_s_m=args.until_s, wait_for_ecu_s=args.wait_for_ecu_s,
+        realtime_priority=args.rt_priority,
+        lockstep_resend_ms=50.0 if (faults.drop or faults.corrupt) else 0.0,
+        stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "plant" else None)
+    injector = FaultInjector(faults, salt=1) if faults.any_frame_faults else None
+    node_bus = NodeBus(open_bus(config), "PLANT", faults=injector)
     recorder = _recorder_for(args, "plant")
     node = PlantNode(node_bus, scenario, settings, config, recorder=recorder)
     if recorder is not None:
@@ -161,6 +166,12 @@ def cmd_plant(args) -> int:
         node_bus.close()
         result = getattr(node, "result", None)
         if result is not None:
+            if faults.text:
+                result.summary["faults"] = {**faults.as_dict(),
+                                            "plant": node_bus.stats().get("faults_applied", {})}
+                if args.ecu_report and Path(args.ecu_report).exists():
+                    result.summary["faults"]["ecu"] = json.loads(
+                        Path(args.ecu_report).read_text()).get("faults_applied", {})
             if args.summary:
                 _write_json(args.summary, result.summary)
             if args.trace:
@@ -184,12 +195,16 @@ def cmd_ecu(args) -> int:
     from ecu.planner import MotionPlanner, SolverSettings
     from .bus import open_bus
     from .node_bus import NodeBus
+    from .faults import FaultInjector, parse_faults
+    faults = parse_faults(args.faults)
     config = _bus_config(args)
     controller = replace(ControllerSettings(), solver=SolverSettings(backend=args.planner_backend),
                          predictive_obstacle=args.predictive_obstacle)
-    settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s)
+    settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s,
+                           stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None)
     planner = MotionPlanner(controller.planner, controller.solver)
-    node_bus = NodeBus(open_bus(config), "ECU")
+    injector = FaultInjector(faults, salt=2) if faults.any_frame_faults else None
+    node_bus = NodeBus(open_bus(config), "ECU", faults=injector)
     recorder = _recorder_for(args, "ecu")
     node = EcuNode(node_bus, settings, planner=planner, recorder=recorder)
     print(f"ecu: on {config['interface']}:{config['channel']}, planner {args.planner_backend}; "
@@ -204,6 +219,9 @@ def cmd_ecu(args) -> int:
         if args.plans:
             from .plans_io import save_plans
             save_plans(args.plans, result)
+        if args.report:
+            _write_json(args.report, {"end_reason": result.end_reason,
+                                      "safe_state": result.safe_state, **result.bus})
         if recorder is not None:
             recorder.finish(node)
             recorder.close()
@@ -304,6 +322,7 @@ def _launch(args, config: dict) -> int:
     summary_part = workdir / "summary.json"
     plant_trace, ecu_trace = workdir / "plant.npz", workdir / "ecu.npz"
     plans_file = workdir / "plans.json"
+    ecu_report = workdir / "ecu.json"
     rec_args_plant, rec_args_ecu, rrd_parts = [], [], []
     if args.rrd or args.spawn or args.connect:
         common = ["--recording-id", recording_id]
@@ -329,7 +348,9 @@ def _launch(args, config: dict) -> int:
             _wait_for_file(ready, procs["recorder"], 30.0)
         ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, "--trace", str(ecu_trace),
                    "--plans", str(plans_file), "--planner-backend", args.planner_backend,
-                   *rec_args_ecu]
+                   "--report", str(ecu_report), *rec_args_ecu]
+        if args.faults:
+            ecu_cmd += ["--faults", args.faults]
         if args.predictive_obstacle:
             ecu_cmd.append("--predictive-obstacle")
         procs["ecu"] = subprocess.Popen(ecu_cmd, env=env)
@@ -369,6 +390,13 @@ def _launch(args, config: dict) -> int:
     summary = json.loads(summary_part.read_text())
     summary["wall_time_s"] = wall
     summary["processes"] = {"plant_exit": plant_rc, "ecu_exit": ecu_rc}
+    if ecu_report.exists():
+        ecu = json.loads(ecu_report.read_text())
+        summary["ecu"] = {"end_reason": ecu.get("end_reason"), "safe_state": ecu.get("safe_state"),
+                          "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
+                          "rejected_by_reason": ecu.get("rejected_by_reason")}
+        if "faults" in summary and "faults_applied" in ecu:
+            summary["faults"]["ecu"] = ecu["faults_applied"]
     if plans_file.exists():
         from .plans_io import load_plans
         plans = load_plans(plans_file)
@@ -461,6 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     plant.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
     plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
+    plant.add_argument("--ecu-report", help=argparse.SUPPRESS)
     plant.add_argument("--rt-priority", type=int, default=0,
                        help="try SCHED_FIFO with this priority in real time")
     plant.set_defaults(func=cmd_plant)
@@ -472,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
     ecu.add_argument("--plans", metavar="PATH", help="save every plan (json)")
     ecu.add_argument("--wait-for-plant-s", type=float, default=120.0)
+    ecu.add_argument("--faults", metavar="SPEC", help="fault injection on the ECU's frames")
+    ecu.add_argument("--report", metavar="PATH", help="save the ECU's own report (json)")
     _add_controller_options(ecu)
     ecu.set_defaults(func=cmd_ecu)
 

@@ -22,7 +22,7 @@ class NodeBus:
     """A DBC node (``ECU`` or ``PLANT``) on an open python-can bus."""
 
     def __init__(self, bus: can.BusABC, node: str, db=None, max_delta_counter: int = 1,
-                 on_frame=None) -> None:
+                 faults=None) -> None:
         self.bus = bus
         self.node = node
         self.db = db or load_database()
@@ -30,7 +30,7 @@ class NodeBus:
         self.parser = Parser(self.db, node, max_delta_counter=max_delta_counter)
         self.frames_sent = 0
         self.send_errors = 0
-        self._on_frame = on_frame  # optional tap (e.g. fault injection, recorder) of sent frames
+        self.faults = faults  # a bus_tools.faults.FaultInjector for this node's frames, or None
 
     def send(self, message_name: str, signals: dict) -> can.Message:
         msg = self.packer.pack(message_name, signals)
@@ -38,16 +38,38 @@ class NodeBus:
         return msg
 
     def send_message(self, msg: can.Message) -> None:
+        if self.faults is None:
+            self._send_now(msg)
+            return
+        self.frames_sent += 1  # counted as the node sent it, whatever the faults do to it
+        for out in self.faults.submit(msg, time.monotonic_ns()):
+            self._send_now(out, count=False)
+
+    def _send_now(self, msg: can.Message, count: bool = True) -> None:
         try:
             self.bus.send(msg)
         except can.CanOperationError as exc:
             self.send_errors += 1
             raise BusUnavailableError(f"sending {msg.arbitration_id:#x} on the bus failed: "
                                       f"{exc}") from exc
-        self.frames_sent += 1
+        if count:
+            self.frames_sent += 1
+
+    def _release_delayed(self) -> float | None:
+        """Send delayed frames that are due; seconds until the next one (None: none waiting)."""
+        if self.faults is None:
+            return None
+        now = time.monotonic_ns()
+        for out in self.faults.release(now):
+            self._send_now(out, count=False)
+        due = self.faults.next_due_ns()
+        return None if due is None else max((due - now) * 1e-9, 0.0)
 
     def recv(self, timeout_s: float | None) -> Decoded | None:
         """Next frame for this node that passes every check, or None (timeout, rejected, own)."""
+        next_due = self._release_delayed()
+        if next_due is not None:
+            timeout_s = next_due if timeout_s is None else min(timeout_s, next_due)
         try:
             msg = self.bus.recv(timeout_s)
         except can.CanOperationError as exc:
@@ -71,13 +93,22 @@ class NodeBus:
         return sum(self.parser.accepted.values()) + self.parser.rejected
 
     def stats(self) -> dict:
-        return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
+        out = {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
                 "rejected": self.parser.rejected,
                 "rejected_by_reason": {k: v for k, v in self.parser.rejected_by_reason.items()
                                        if v},
                 "own_frames_ignored": self.parser.own_frames}
+        if self.faults is not None:
+            out["faults_applied"] = dict(self.faults.counts)
+        return out
 
     def close(self) -> None:
+        if self.faults is not None:  # frames still held by a delay fault leave now
+            try:
+                for out in self.faults.release(2**63 - 1):
+                    self._send_now(out, count=False)
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                log.debug("could not send the delayed frames", exc_info=True)
         try:
             self.bus.shutdown()
         except Exception:  # noqa: BLE001 - shutting down a broken bus must not mask the cause

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -56,7 +57,7 @@ class EcuSettings:
     only slows the exchange down)."""
     wait_for_plant_s: float = 120.0
     """Give up when no plant starts within this time."""
-    plant_gone_s: float = 5.0
+    plant_gone_s: float = 2.0
     """In safe state, exit when the plant has said nothing for this long."""
     announce_period_ms: float = 100.0
     """ECU_STATUS period while waiting for the plant."""
@@ -64,6 +65,8 @@ class EcuSettings:
     """ECU_REFERENCE every this many state frames (100 Hz)."""
     status_period_ticks: int = 100
     """ECU_STATUS every this many state frames while running."""
+    stop_at_s_m: float | None = None
+    """Fault injection: the ECU stops dead when a state frame reports s beyond this."""
 
 
 @dataclass
@@ -264,6 +267,10 @@ class EcuNode:
                     if self.result.safe_state:
                         continue  # stays safe: a lost plant does not get control back mid-run
                     running = True
+                    if st.stop_at_s_m is not None and sig["s"] >= st.stop_at_s_m:
+                        log.error("fault injection: the ECU stops dead at s = %.2f m",
+                                  st.stop_at_s_m)
+                        os._exit(70)
                     self._on_state(sig)
                     # counted from our answer: our own solve time is not the plant's silence
                     last_state_ns = time.monotonic_ns()

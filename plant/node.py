@@ -72,6 +72,11 @@ class PlantSettings:
     """Safety limit on the run's length (60 s simulated)."""
     realtime_priority: int = 0
     """Try SCHED_FIFO with this priority in real time (0: do not try)."""
+    lockstep_resend_ms: float = 0.0
+    """Lockstep: resend the state frame of a tick not answered within this wall time (0: never;
+    the launcher sets 50 ms when faults can lose frames)."""
+    stop_at_s_m: float | None = None
+    """Fault injection: the plant stops dead here (no summary, no goodbye), as if it crashed."""
 
 
 @dataclass
@@ -110,6 +115,8 @@ class PlantNode:
         self.latencies_us: list[float] = []
         self.jitter_us: list[float] = []
         self.command_timeouts = 0
+        self.duplicate_answers = 0
+        self.state_resends = 0
         self.late_commands = 0
         self.fallback: dict | None = None
         self.ecu_state = "unknown"
@@ -167,6 +174,9 @@ class PlantNode:
         name, sig = decoded.name, decoded.signals
         if name == "ECU_COMMAND":
             tick = int(sig["tick_answered"])
+            if tick == self._last_command_tick and self.settings.lockstep_resend_ms:
+                self.duplicate_answers += 1  # the answer to a resent state: already applied
+                return
             if tick > self.world.tick or tick <= self._last_command_tick:
                 # answers a tick not sent yet, or older than what is held: replay or confusion
                 self.nb.parser.count_rejection("stale_tick")
@@ -249,21 +259,36 @@ class PlantNode:
                         self._send_road_segment()
                     return
 
+    def _check_stop(self) -> None:
+        stop = self.settings.stop_at_s_m
+        if stop is not None and self.world.sample().s >= stop:
+            log.error("fault injection: the plant stops dead at s = %.2f m", stop)
+            os._exit(70)
+
     def _lockstep_tick(self) -> None:
         world = self.world
+        self._check_stop()
         if world.tick % PERCEPTION_PERIOD_TICKS == 0:
             self._send_environment()
         if world.tick % STATUS_PERIOD_TICKS == 0:
             self._send_status("running")
         self._send_state()
         if self.fallback is None:
-            deadline = time.monotonic_ns() + int(self.settings.lockstep_wait_ms * 1e6)
+            start = time.monotonic_ns()
+            deadline = start + int(self.settings.lockstep_wait_ms * 1e6)
+            resend_ns = int(self.settings.lockstep_resend_ms * 1e6)
             answered = False
-            for decoded in self.nb.recv_until(deadline):
-                self._handle(decoded)
-                if self._last_command_tick == world.tick:
-                    answered = True
-                    break
+            while not answered and time.monotonic_ns() < deadline:
+                slice_end = min(deadline, time.monotonic_ns() + resend_ns) if resend_ns else \
+                    deadline
+                for decoded in self.nb.recv_until(slice_end):
+                    self._handle(decoded)
+                    if self._last_command_tick == world.tick:
+                        answered = True
+                        break
+                if not answered and resend_ns and time.monotonic_ns() < deadline:
+                    self.state_resends += 1  # the state or its answer was lost: ask again
+                    self._send_state()
             if not answered:
                 self.command_timeouts += 1
                 self._engage_fallback(f"no ECU_COMMAND answered tick {world.tick} within "
@@ -279,6 +304,7 @@ class PlantNode:
         fallback_ticks = int(self.settings.fallback_after_ms * 1e6 / tick_ns)
         while not world.finished(self.settings.until_s_m) and world.tick < self.settings.max_ticks:
             k = world.tick
+            self._check_stop()
             deadline = start + k * tick_ns
             now = time.monotonic_ns()
             if now < deadline:  # absolute deadlines: no drift however long a tick took
@@ -371,7 +397,8 @@ class PlantNode:
             "bus": {**self.nb.stats(), "command_timeouts": self.command_timeouts,
                     "late_commands": self.late_commands,
                     "latency_us_p50": _percentile(lat, 50), "latency_us_p99": _percentile(lat, 99),
-                    "latency_samples": len(lat)},
+                    "latency_samples": len(lat), "state_resends": self.state_resends,
+                    "duplicate_answers": self.duplicate_answers},
             "ticks": self.world.tick,
             "sim_time_s": self.world.time_s, "wall_time_s": wall_s,
             "realtime_factor": self.world.time_s / run_wall_s if run_wall_s > 0 else 0.0,
