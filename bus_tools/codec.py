@@ -16,6 +16,16 @@ the signals ``e2e_crc`` (bits 0-15, little-endian, bytes 0-1) and ``e2e_counter`
 The ``Packer`` fills counter and CRC itself; the caller never supplies them. The
 ``Parser`` checks them and returns the application signals only.
 
+SecOC (``bus_tools.secoc``, which documents the layout and the keys): a message with a non-zero
+DBC attribute ``SecOCReservedBytes`` (ECU_COMMAND) ends in a 12-byte trailer outside the DBC
+signals, a 32-bit truncated freshness value then a 64-bit truncated HMAC-SHA256 over data id,
+bytes 2.. of the frame up to the trailer and the full 64-bit freshness value. The ``Packer``
+fills it (then the CRC, over the whole frame, trailer included); the ``Parser`` checks the CRC,
+a repeated counter, then the freshness (``stale_freshness``) and the MAC (``bad_mac``), and only
+then a skipped counter, so that no frame without the key can move any receiver state. Both
+default to SecOC with the public development key (FOR THE EMULATION ONLY); ``secoc=False``
+switches it off, a ``SecocConfig`` gives the key.
+
 Enum signals (DBC ``VAL_``) are encoded from their name (``"running"``) or their
 number; they decode to their name as a ``str`` (an undefined number decodes to int).
 """
@@ -32,9 +42,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import binascii
 import can
 import cantools
-import binascii
 
 from cantools.autosar.end_to_end import compute_profile5_crc  # noqa: F401 - the reference
 from cantools.database.can import Database
@@ -42,6 +52,17 @@ from cantools.database.can.message import Message as DbcMessage
 from cantools.database.can.signal import Signal as DbcSignal
 
 from bus_tools.errors import MooseHilError
+from bus_tools.secoc import (
+    FRESHNESS_MAX,
+    FRESHNESS_TX_BYTES,
+    FRESHNESS_TX_MODULO,
+    MAC_BYTES,
+    SECOC_RESERVED_BYTES_ATTRIBUTE,
+    TRAILER_BYTES,
+    SecocConfig,
+    as_config,
+    reconstruct_freshness,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +86,8 @@ REJECT_REPEATED_COUNTER = "repeated_counter"
 REJECT_SKIPPED_COUNTER = "skipped_counter"
 REJECT_DECODE_ERROR = "decode_error"
 REJECT_OUT_OF_RANGE = "out_of_range"
+REJECT_STALE_FRESHNESS = "stale_freshness"
+REJECT_BAD_MAC = "bad_mac"
 REJECTION_REASONS = (
     REJECT_NOT_DATA_FRAME,
     REJECT_UNKNOWN_ID,
@@ -75,6 +98,8 @@ REJECTION_REASONS = (
     REJECT_SKIPPED_COUNTER,
     REJECT_DECODE_ERROR,
     REJECT_OUT_OF_RANGE,
+    REJECT_STALE_FRESHNESS,
+    REJECT_BAD_MAC,
 )
 
 
@@ -202,6 +227,12 @@ class _FrameSpec:
             raise DatabaseError(f"{self.name}: has only one of {sorted(E2E_SIGNALS)}")
         if self.has_e2e:
             self._check_e2e_layout()
+        # SecOC trailer: bytes secoc_offset .. length-1 (None: the message carries no SecOC)
+        self.secoc_offset: int | None = None
+        reserved = _attribute_value(message, SECOC_RESERVED_BYTES_ATTRIBUTE)
+        if reserved:
+            self._check_secoc_layout(int(reserved))
+            self.secoc_offset = self.length - TRAILER_BYTES
         self.multiplexer: DbcSignal | None = next(
             (signal for signal in message.signals if signal.is_multiplexer), None)
         self.mux_ids: frozenset[int] = frozenset(
@@ -228,6 +259,25 @@ class _FrameSpec:
         if not 0 <= self.data_id <= 0xFFFF:
             raise DatabaseError(f"{self.name}: E2E data id {self.data_id} is not 16-bit")
 
+    def _check_secoc_layout(self, reserved: int) -> None:
+        if reserved != TRAILER_BYTES:
+            raise DatabaseError(
+                f"{self.name}: {SECOC_RESERVED_BYTES_ATTRIBUTE} is {reserved}, the SecOC trailer "
+                f"is {TRAILER_BYTES} bytes ({FRESHNESS_TX_BYTES} freshness + {MAC_BYTES} MAC)")
+        if not self.has_e2e:
+            raise DatabaseError(f"{self.name}: SecOC needs the E2E header (CRC over the trailer)")
+        offset = self.length - TRAILER_BYTES
+        if offset < 4:
+            raise DatabaseError(f"{self.name}: {self.length} bytes leave no room for a SecOC "
+                                f"trailer of {TRAILER_BYTES} bytes after the E2E header")
+        for signal in self.message.signals:
+            if signal.byte_order != "little_endian":
+                raise DatabaseError(f"{self.name}.{signal.name}: SecOC messages must use "
+                                    f"little-endian signals")
+            if signal.start + signal.length > 8 * offset:
+                raise DatabaseError(f"{self.name}.{signal.name}: overlaps the SecOC trailer "
+                                    f"(bytes {offset}..{self.length - 1})")
+
     def application_signals(self, mux_value: int | None) -> list[DbcSignal]:
         """The signals the caller supplies for a frame with this multiplexer value."""
         return [signal for signal in self.message.signals
@@ -253,15 +303,30 @@ class Decoded:
 
 
 class Packer:
-    """Encodes the messages that ``sender`` (a DBC node) sends, with counter and CRC."""
+    """Encodes the messages that ``sender`` (a DBC node) sends, with counter and CRC.
 
-    def __init__(self, db: Database, sender: str) -> None:
+    ``secoc``: a ``SecocConfig``; None or True: SecOC with the public development key (FOR THE
+    EMULATION ONLY); False: no SecOC (the trailer stays 0xFF). Messages with a SecOC trailer get
+    their freshness value (1, 2, ... per message) and MAC before the CRC.
+    """
+
+    def __init__(self, db: Database, sender: str,
+                 secoc: SecocConfig | bool | None = None) -> None:
         self._specs = _frame_specs(db)
         node_names = {node.name for node in db.nodes}
         if sender not in node_names:
             raise CodecError(f"sender {sender!r} is not a DBC node (nodes: {sorted(node_names)})")
         self.sender = sender
+        self.secoc: SecocConfig = as_config(secoc)
         self._next_counter: dict[str, int] = {name: 0 for name in self._specs}
+        self._next_freshness: dict[str, int] = {
+            name: 1 for name, spec in self._specs.items() if spec.secoc_offset is not None}
+
+    def next_freshness(self, message_name: str) -> int | None:
+        """The full freshness value the next frame of a SecOC message will carry (else None)."""
+        if message_name not in self._specs:
+            raise UnknownMessageError(f"unknown message {message_name!r}")
+        return self._next_freshness.get(message_name)
 
     def pack(self, message_name: str, signals: Mapping[str, Any]) -> can.Message:
         """Encode ``signals`` (application signals only) into a ready-to-send frame."""
@@ -282,10 +347,21 @@ class Packer:
             payload = spec.message.encode(values, scaling=True, padding=True, strict=False)
         except Exception as exc:  # cantools EncodeError and friends, after our own checks
             raise CodecError(f"{message_name}: cannot encode: {exc}") from exc
-        if spec.has_e2e:
+        freshness: int | None = None
+        if spec.secoc_offset is not None and self.secoc.enabled:
+            freshness = self._next_freshness[message_name]
+            if freshness > FRESHNESS_MAX:
+                raise CodecError(f"{message_name}: SecOC freshness value exhausted")
+            offset = spec.secoc_offset
+            payload = (bytes(payload[:offset])
+                       + (freshness % FRESHNESS_TX_MODULO).to_bytes(FRESHNESS_TX_BYTES, "little"))
+            payload += self.secoc.mac(spec.data_id, payload[2:offset], freshness)
+        if spec.has_e2e:  # last: the CRC covers the SecOC trailer too
             crc = profile5_crc(payload, spec.data_id)
             payload = bytes((crc & 0xFF, crc >> 8)) + bytes(payload[2:])
         self._next_counter[message_name] = (counter + 1) % E2E_COUNTER_MODULO
+        if freshness is not None:
+            self._next_freshness[message_name] = freshness + 1
         return can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended_id,
                            is_fd=spec.is_fd, bitrate_switch=spec.bitrate_switch,
                            data=payload)
@@ -364,11 +440,18 @@ class Parser:
 
     Rejected frames (returned as None, counted by reason) change nothing, except that a
     skipped counter resynchronises the counter on that frame, so that the next frame in
-    order is accepted. Frames sent by the receiver's own node are ignored and counted
+    order is accepted (for a SecOC message only once the frame is authentic; it then also
+    moves the freshness value). Frames sent by the receiver's own node are ignored and counted
     in ``own_frames`` (python-can's udp_multicast echoes a node's own frames).
+
+    ``secoc``: as for ``Packer`` (None or True: the development key, EMULATION ONLY; False: the
+    SecOC trailer is not checked). With SecOC, frames of a SecOC message whose freshness is not
+    strictly newer (or too far ahead) are rejected as ``stale_freshness``, whose MAC does not
+    verify as ``bad_mac``.
     """
 
-    def __init__(self, db: Database, receiver: str | None, max_delta_counter: int = 1) -> None:
+    def __init__(self, db: Database, receiver: str | None, max_delta_counter: int = 1,
+                 secoc: SecocConfig | bool | None = None) -> None:
         self._specs = _frame_specs(db)
         node_names = {node.name for node in db.nodes}
         if receiver is not None and receiver not in node_names:
@@ -380,6 +463,8 @@ class Parser:
                              f"got {max_delta_counter}")
         self.receiver = receiver
         self.max_delta_counter = max_delta_counter
+        self.secoc: SecocConfig = as_config(secoc)
+        self._latest_freshness: dict[str, int] = {}
         self._by_id = {(spec.frame_id, spec.is_extended_id): spec
                        for spec in self._specs.values()}
         self._last_counter: dict[str, int] = {}
@@ -399,6 +484,11 @@ class Parser:
     @property
     def accepted(self) -> dict[str, int]:
         return dict(self._accepted)
+
+    def latest_freshness(self, message_name: str) -> int:
+        """The latest accepted full SecOC freshness value of a message (0: none yet)."""
+        self._require_message(message_name)
+        return self._latest_freshness.get(message_name, 0)
 
     def last_valid(self, message_name: str) -> Decoded | None:
         """The latest accepted frame of a message, or None if none yet."""
@@ -429,20 +519,37 @@ class Parser:
             return self._reject(REJECT_WRONG_LENGTH, msg,
                                 f"{spec.name} has {spec.length} bytes, got {len(data)}")
         counter: int | None = None
+        freshness: int | None = None
         if spec.has_e2e:
             if len(data) < 4 or profile5_crc(data, spec.data_id) != data[0] | (data[1] << 8):
                 return self._reject(REJECT_BAD_CRC, msg, spec.name)
             counter = data[2]
             last_counter = self._last_counter.get(spec.name)
+            skipped = False
             if last_counter is not None:
                 delta = (counter - last_counter) % E2E_COUNTER_MODULO
                 if delta == 0:
                     return self._reject(REJECT_REPEATED_COUNTER, msg,
                                         f"{spec.name} counter {counter} again")
-                if delta > self.max_delta_counter:
-                    self._last_counter[spec.name] = counter  # resync on this frame
-                    return self._reject(REJECT_SKIPPED_COUNTER, msg,
-                                        f"{spec.name} counter {last_counter} -> {counter}")
+                skipped = delta > self.max_delta_counter
+            offset = spec.secoc_offset
+            if offset is not None and self.secoc.enabled:
+                latest = self._latest_freshness.get(spec.name, 0)
+                truncated = int.from_bytes(data[offset:offset + FRESHNESS_TX_BYTES], "little")
+                freshness = reconstruct_freshness(latest, truncated,
+                                                  self.secoc.acceptance_window)
+                if freshness is None:
+                    return self._reject(REJECT_STALE_FRESHNESS, msg,
+                                        f"{spec.name} freshness {truncated:#x} after {latest:#x}")
+                if not self.secoc.verify(spec.data_id, data[2:offset], freshness,
+                                         data[offset + FRESHNESS_TX_BYTES:]):
+                    return self._reject(REJECT_BAD_MAC, msg, spec.name)
+            if skipped:
+                self._last_counter[spec.name] = counter  # resync on this (authentic) frame
+                if freshness is not None:
+                    self._latest_freshness[spec.name] = freshness
+                return self._reject(REJECT_SKIPPED_COUNTER, msg,
+                                    f"{spec.name} counter {last_counter} -> {counter}")
         try:
             raw_signals = spec.message.decode(data, decode_choices=True, scaling=True)
         except Exception as exc:  # cantools DecodeError, bad multiplexer value, ...
@@ -464,6 +571,8 @@ class Parser:
                 signals[signal_name] = str(value)  # a choice name
         if counter is not None:
             self._last_counter[spec.name] = counter
+        if freshness is not None:
+            self._latest_freshness[spec.name] = freshness
         decoded = Decoded(name=spec.name, signals=signals, timestamp_ns=now_ns, counter=counter)
         self._last_valid[spec.name] = decoded
         self._accepted[spec.name] += 1
@@ -496,6 +605,7 @@ __all__ = [
     "Packer",
     "Parser",
     "REJECTION_REASONS",
+    "SecocConfig",
     "SignalRangeError",
     "SignalValueError",
     "UnknownMessageError",

@@ -133,6 +133,7 @@ class Controller:
         self._next_trigger_s: float | None = None
         self._last_solved: Plan | None = None
         self._handed_over = False
+        self._worker_future: concurrent.futures.Future | None = None
         self._executor = (None if settings.synchronous else
                           concurrent.futures.ThreadPoolExecutor(
                               1, thread_name_prefix="planner", initializer=_lower_priority,
@@ -170,6 +171,16 @@ class Controller:
 
     def _trigger(self, s: float, state_now: np.ndarray, time_s: float, speed: float) -> None:
         p = self.settings.planner
+        # the next start on the 2 m grid that the car has not reached yet: after a late plan the
+        # trigger may come later than its grid point, and a start already passed is skipped
+        steps = math.floor((s - self._next_trigger_s) / p.replan_distance_m + 1e-9)
+        if steps > 0:
+            for k in range(steps):
+                skipped = self._next_trigger_s + (k + 1) * p.replan_distance_m
+                self.records.append(PlanRecord(-1, skipped, s, time_s, math.nan, -1,
+                                               "skipped_solver_busy", False, math.nan, math.nan,
+                                               math.nan, True, False))
+            self._next_trigger_s += steps * p.replan_distance_m
         start_s = self._next_trigger_s + p.replan_distance_m
         reference_plan = self.active if self.active is not None else braking_plan(s, speed, p)
         start_state = predict_start_state(p, reference_plan, self.road.kappa_at, s, state_now,
@@ -190,6 +201,7 @@ class Controller:
         else:
             pending.future = self._executor.submit(self._solve, start_s, start_state, time_s,
                                                    previous)
+            self._worker_future = pending.future
         self._pending = pending
         self._next_trigger_s = start_s
 
@@ -248,7 +260,9 @@ class Controller:
                 self._next_trigger_s = s  # detection: the first 2 m are straight-line braking
                 self.active = braking_plan(s, speed, p, plan_id=0)
             self._activate(s)
-            if self._pending is None and s >= self._next_trigger_s and not self._handed_over:
+            worker_busy = self._worker_future is not None and not self._worker_future.done()
+            if self._pending is None and s >= self._next_trigger_s and not self._handed_over \
+                    and not worker_busy:
                 sigma = meas.dpsi + math.atan2(meas.vy, max(meas.vx, 0.1))
                 self._trigger(s, np.array([e, sigma, speed**2]), time_s, speed)
         plan = self.active

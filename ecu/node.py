@@ -90,7 +90,7 @@ class EcuResult:
 
 
 def _status_code(record) -> int:
-    if record.status == "late":
+    if record.status in ("late", "skipped_solver_busy"):
         return _STATUS_CODES["late"]
     if record.success:
         return _STATUS_CODES["solved"]
@@ -118,6 +118,7 @@ class EcuNode:
         self.settings = settings
         self.planner = planner or MotionPlanner(settings.controller.planner,
                                                 settings.controller.solver)
+        self.planner.warm_up()
         self.controller: Controller | None = None
         self.result = EcuResult()
         self.recorder = recorder
@@ -217,8 +218,8 @@ class EcuNode:
                 "iterations": max(record.iterations, 0) % 65536,
                 "status": _status_code(record), "missed": int(record.missed),
                 "mu": _clip(_finite(record.mu), -5, 5),
-                "budget_ms": _clip(record.budget_ms, 0, 10000),
-                "slack_ms": _clip(record.budget_ms - solve_ms, -10000, 10000)})
+                "budget_ms": _clip(_finite(record.budget_ms), 0, 10000),
+                "slack_ms": _clip(_finite(record.budget_ms) - solve_ms, -10000, 10000)})
 
     def _send_status(self, state: str, error: str = "none") -> None:
         self.nb.send("ECU_STATUS", {"state": state, "plans_done": len(

@@ -293,6 +293,14 @@ class MotionPlanner:
                               "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
         return {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
 
+    def warm_up(self) -> None:
+        """Solve one throw-away problem: the first call of a solver pays one-off set-up costs
+        that a real-time first plan must not."""
+        n = self.params.n_intervals
+        self.solve(0.0, np.array([0.0, 0.0, 400.0]), np.zeros(n + 1), np.full(n + 1, -2.5),
+                   np.full(n + 1, 2.5))
+        self._next_id = 1
+
     # -- one plan ------------------------------------------------------------------------------
     def node_positions(self, start_s_m: float) -> np.ndarray:
         return start_s_m + self.params.ds_m * np.arange(self.params.n_intervals + 1)
