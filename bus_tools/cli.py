@@ -418,9 +418,14 @@ def _launch(args, config: dict) -> int:
     if args.summary:
         _write_json(args.summary, summary)
     _print_summary(summary)
+    from .faults import parse_faults
+    stopped = parse_faults(args.faults).stop_node
     if plant_rc != 0:
         raise CliError(f"the plant node failed (exit code {plant_rc}); the summary above is "
                        f"what it judged before it stopped")
+    if ecu_rc not in (0, None) and stopped != "ecu":
+        raise CliError(f"the ECU node failed (exit code {ecu_rc}); the plant finished the run "
+                       f"without it (fallback engaged: {summary.get('fallback_engaged')})")
     return 0
 
 
