@@ -292,7 +292,7 @@ def cmd_run(args) -> int:
                 at = raw.index("run")
                 argv = [*_self_command(), *raw[:at], "run", *raw[at + 1:],
                         "--interface", "udp_multicast"]
-                return subprocess.call(private_netns_command(argv))
+                return _call_forwarding_interrupt(private_netns_command(argv))
             raise CliError(
                 "no SocketCAN on this kernel and not root: expected one of\n"
                 "  sudo moose-hil run ...            (udp_multicast in a private network "
@@ -308,6 +308,20 @@ def cmd_run(args) -> int:
                        "`moose-hil run` starts two processes; expected socketcan, udp_multicast "
                        "or a hardware interface")
     return _launch(args, config)
+
+
+def _call_forwarding_interrupt(argv: list[str]) -> int:
+    """Run ``argv``; on Ctrl-C let it finish its own shutdown (it got the SIGINT too) instead
+    of killing it, so that it still writes the summary of the interrupted run."""
+    proc = subprocess.Popen(argv)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        try:
+            return proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait()
 
 
 def _launch(args, config: dict) -> int:
@@ -339,6 +353,7 @@ def _launch(args, config: dict) -> int:
     env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
     procs: dict[str, subprocess.Popen] = {}
     started = time.perf_counter()
+    interrupted = False
     try:
         if args.candump:
             ready = workdir / "recorder.ready"
@@ -372,6 +387,7 @@ def _launch(args, config: dict) -> int:
     except KeyboardInterrupt:
         print("moose-hil: interrupted, stopping the nodes ...", file=sys.stderr)
         plant_rc, ecu_rc = 130, 130
+        interrupted = True
     finally:
         for name in ("plant", "ecu", "recorder"):
             proc = procs.get(name)
@@ -390,6 +406,8 @@ def _launch(args, config: dict) -> int:
     summary = json.loads(summary_part.read_text())
     summary["wall_time_s"] = wall
     summary["processes"] = {"plant_exit": plant_rc, "ecu_exit": ecu_rc}
+    if interrupted:
+        summary["interrupted"] = True
     if ecu_report.exists():
         ecu = json.loads(ecu_report.read_text())
         summary["ecu"] = {"end_reason": ecu.get("end_reason"), "safe_state": ecu.get("safe_state"),
@@ -420,6 +438,8 @@ def _launch(args, config: dict) -> int:
     _print_summary(summary)
     from .faults import parse_faults
     stopped = parse_faults(args.faults).stop_node
+    if interrupted:
+        raise KeyboardInterrupt
     if plant_rc != 0:
         raise CliError(f"the plant node failed (exit code {plant_rc}); the summary above is "
                        f"what it judged before it stopped")
@@ -495,8 +515,8 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
     plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
     plant.add_argument("--ecu-report", help=argparse.SUPPRESS)
-    plant.add_argument("--rt-priority", type=int, default=0,
-                       help="try SCHED_FIFO with this priority in real time")
+    plant.add_argument("--rt-priority", type=int, default=10,
+                       help="real time: try SCHED_FIFO with this priority (0: do not)")
     plant.set_defaults(func=cmd_plant)
 
     ecu = sub.add_parser("ecu", help="the controller node")

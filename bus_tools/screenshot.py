@@ -28,6 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import uuid
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -106,9 +107,10 @@ def _find_view(views: Sequence[Any], view: str):
 
 def screenshot_recording(rrd_path: str | os.PathLike, out_png: str | os.PathLike, *,
                          time_s: float | None = None, width: int = 1600, height: int = 1000,
-                         blueprint: Any = None, view: str | None = None,
-                         timeline: str = "sim_time", max_size: int | None = None,
-                         isolate_network: bool | None = None,
+                         view: str | None = None, solo: bool = False,
+                         visual_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+                         time_panel: str = "collapsed", timeline: str = "sim_time",
+                         max_size: int | None = None, isolate_network: bool | None = None,
                          timeout_s: float = 60.0) -> Path:
     """Open ``rrd_path`` in a headless rerun viewer and save a screenshot to ``out_png``.
 
@@ -116,10 +118,13 @@ def screenshot_recording(rrd_path: str | os.PathLike, out_png: str | os.PathLike
       ``None``: at the end of the recording (the whole run drawn);
     - ``width`` x ``height``: the viewer's size in logical points (= pixels here: the headless
       viewer paints at 1 pixel per point);
-    - ``blueprint``: a layout to use instead of the recording's own: a ``rerun.blueprint``
-      ``Blueprint`` (or a path to a ``.rbl`` file); it applies to the recording's application;
-    - ``view``: capture only the view with this name, origin (e.g. ``/scene``) or id; ``None``:
-      the whole viewer;
+    - ``view``: capture only the view with this name, origin (e.g. ``/scene``) or id, at its
+      size in the recording's layout; ``None``: the whole viewer;
+    - ``solo``: show only ``view``, filling the viewer (top, blueprint and selection panels
+      hidden, the time panel as ``time_panel``: ``collapsed`` (one line with the time cursor),
+      ``hidden`` or ``expanded``), and capture it (the view alone, without the time panel);
+    - ``visual_bounds``: ``((x0, x1), (y0, y1))``: the part of a 2D ``view`` to show, in the
+      view's coordinates (the scene's: world X, -Y; see ``recording.scene_bounds``);
     - ``max_size``: scale the image down so its longest side is at most this;
     - ``isolate_network``: run the viewer inside a private network namespace (``lo`` only);
       ``None``: when this process can make one (root).
@@ -134,45 +139,46 @@ def screenshot_recording(rrd_path: str | os.PathLike, out_png: str | os.PathLike
     require_vulkan()
     if width < 64 or height < 64:
         raise ScreenshotError(f"viewer size {width}x{height} too small")
+    if (solo or visual_bounds is not None) and view is None:
+        raise ScreenshotError("solo and visual_bounds need a view")
+    if time_panel not in ("collapsed", "hidden", "expanded"):
+        raise ScreenshotError(f"time_panel {time_panel!r}: collapsed, hidden or expanded")
+    if visual_bounds is not None:
+        (x0, x1), (y0, y1) = visual_bounds
+        visual_bounds = ((float(x0), float(x1)), (float(y0), float(y1)))
     out.parent.mkdir(parents=True, exist_ok=True)
 
-    from .recording import RECORDING_APP_ID, disable_analytics
+    from .recording import disable_analytics
     disable_analytics()
 
+    opts = dict(time_s=time_s, width=width, height=height, view=view, solo=solo,
+                visual_bounds=visual_bounds, time_panel=time_panel, timeline=timeline,
+                max_size=max_size, timeout_s=timeout_s)
+    if isolate_network is None:
+        from .netns import can_unshare, in_private_netns
+        isolate_network = not in_private_netns() and can_unshare()
+    if isolate_network:
+        return _in_private_netns(rrd, out, **opts)
     with tempfile.TemporaryDirectory(prefix="moose-hil-shot-") as tmp:
-        bp_path: Path | None = None
-        if blueprint is not None:
-            if isinstance(blueprint, (str, os.PathLike)):
-                bp_path = Path(blueprint).resolve()
-            else:
-                bp_path = Path(tmp) / "layout.rbl"
-                blueprint.save(RECORDING_APP_ID, str(bp_path))
-
-        if isolate_network is None:
-            from .netns import can_unshare, in_private_netns
-            isolate_network = not in_private_netns() and can_unshare()
-        if isolate_network:
-            return _in_private_netns(rrd, out, time_s=time_s, width=width, height=height,
-                                     blueprint=bp_path, view=view, timeline=timeline,
-                                     max_size=max_size, timeout_s=timeout_s)
-        return _screenshot_here(rrd, out, time_s=time_s, width=width, height=height,
-                                blueprint=bp_path, view=view, timeline=timeline,
-                                max_size=max_size, timeout_s=timeout_s, tmp=Path(tmp))
+        return _screenshot_here(rrd, out, tmp=Path(tmp), **opts)
 
 
-def _in_private_netns(rrd: Path, out: Path, *, time_s, width, height, blueprint, view,
-                      timeline, max_size, timeout_s) -> Path:
+def _in_private_netns(rrd: Path, out: Path, *, time_s, width, height, view, solo,
+                      visual_bounds, time_panel, timeline, max_size, timeout_s) -> Path:
     """Run this module's command inside a private network namespace (viewer and client)."""
     from .netns import private_netns_command
     argv = [sys.executable, "-m", "bus_tools.screenshot", str(rrd), str(out),
             "--width", str(width), "--height", str(height), "--timeline", timeline,
-            "--timeout-s", str(timeout_s), "--no-isolate"]
+            "--timeout-s", str(timeout_s), "--time-panel", time_panel, "--no-isolate"]
     if time_s is not None:
         argv += ["--time-s", repr(float(time_s))]
-    if blueprint is not None:
-        argv += ["--blueprint", str(blueprint)]
     if view is not None:
         argv += ["--view", view]
+    if solo:
+        argv.append("--solo")
+    if visual_bounds is not None:
+        (x0, x1), (y0, y1) = visual_bounds
+        argv.append("--bounds=" + ",".join(repr(v) for v in (x0, x1, y0, y1)))
     if max_size is not None:
         argv += ["--max-size", str(max_size)]
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
@@ -191,8 +197,29 @@ def _in_private_netns(rrd: Path, out: Path, *, time_s, width, height, blueprint,
     return out
 
 
-def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, blueprint, view, timeline,
-                     max_size, timeout_s, tmp: Path) -> Path:
+def _solo_blueprint(current: dict[str, Any], view_id: str, *, visual_bounds, time_panel,
+                    timeline: str) -> dict[str, Any]:
+    """The recording's blueprint (JSON form) cut down to one view that fills the viewer."""
+    key = f"/view/{view_id}"
+    bp = {k: v for k, v in current.items() if k == key or k.startswith(key + "/")}
+    root = str(uuid.uuid4())
+    bp[f"/container/{root}"] = {"ContainerBlueprint": {
+        "container_kind": "Tabs", "contents": [key], "active_tab": key, "visible": True}}
+    bp["/viewport"] = {"ViewportBlueprint": {"auto_layout": False, "auto_views": False,
+                                             "root_container": root}}
+    for panel in ("top_panel", "blueprint_panel", "selection_panel"):
+        bp[f"/{panel}"] = {"PanelBlueprint": {"state": "Hidden"}}
+    bp["/time_panel"] = {"TimePanelBlueprint": {"state": time_panel.capitalize(),
+                                                "play_state": "Paused", "timeline": timeline}}
+    if visual_bounds is not None:
+        (x0, x1), (y0, y1) = visual_bounds
+        bp[f"{key}/VisualBounds2D"] = {"VisualBounds2D": {"range": {
+            "x_range": [x0, x1], "y_range": [y0, y1]}}}
+    return bp
+
+
+def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, view, solo, visual_bounds,
+                     time_panel, timeline, max_size, timeout_s, tmp: Path) -> Path:
     from rerun.experimental import ViewerClient
 
     from .recording import rerun_executable
@@ -201,7 +228,7 @@ def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, blueprint, 
     viewer_log = tmp / "viewer.log"
     cmd = [rerun_executable(), "--headless", "--window-size", f"{int(width)}x{int(height)}",
            "--bind", "127.0.0.1", "--port", str(port), "--hide-welcome-screen",
-           "--memory-limit", "2GiB"]
+           "--memory-limit", "2GiB", str(rrd)]
     # RERUN_APP_ONLY: what rerun's own spawn sets (no analytics opt-in prompt and the like).
     env = {**os.environ, "RERUN_ANALYTICS": "0", "RERUN_APP_ONLY": "true"}
     log.info("starting a headless rerun viewer on 127.0.0.1:%d (%dx%d)", port, width, height)
@@ -229,24 +256,23 @@ def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, blueprint, 
                                f"({exc})") from exc
                 time.sleep(0.25)
 
-        opened = client.open(str(rrd))
-        if not opened.store_ids:
-            raise fail(f"the viewer opened no recording from {rrd}")
-        store_id = opened.store_ids[0]
         while True:
             state = client.get_state()
-            rec = next((r for r in state.recordings if r.store_id == store_id), None)
+            rec = next((r for r in state.recordings
+                        if any(t.name == timeline and t.end is not None for t in r.timelines)),
+                       None)
             names = {t.name: t for t in rec.timelines} if rec else {}
-            if not state.loading and timeline in names and names[timeline].end is not None:
+            if not state.loading and rec is not None:
+                store_id = rec.store_id
                 break
             if time.monotonic() > deadline:
-                have = ", ".join(names) or "none"
+                have = ", ".join(sorted({t.name for r in state.recordings
+                                         for t in r.timelines})) or "none"
                 raise fail(f"{rrd} did not load within {timeout_s:g} s (timeline {timeline!r} "
                            f"missing? timelines: {have})")
             time.sleep(0.25)
-        if blueprint is not None:
-            client.open(str(blueprint))
-            time.sleep(0.5)
+        if rec.location:
+            client.set_location(rec.location)
 
         tl = names[timeline]
         if time_s is not None:
@@ -265,19 +291,42 @@ def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, blueprint, 
 
         view_id = None
         if view is not None:
-            # the layout may take a frame or two to show up after a blueprint was opened
+            # the recording's layout may take a frame or two to show up
+            view_deadline = min(deadline, time.monotonic() + 5.0)
             while True:
                 try:
                     view_id = _find_view(client.get_state().views, view).view_id
                     break
                 except ScreenshotError:
-                    if time.monotonic() > deadline:
+                    if time.monotonic() > view_deadline:
                         raise
                     time.sleep(0.25)
+        if solo or visual_bounds is not None:
+            current = client.get_blueprint(store_id=store_id).blueprint
+            if solo:
+                new_bp = _solo_blueprint(current, view_id, visual_bounds=visual_bounds,
+                                         time_panel=time_panel, timeline=timeline)
+            else:
+                new_bp = dict(current)
+                new_bp[f"/view/{view_id}/VisualBounds2D"] = _solo_blueprint(
+                    current, view_id, visual_bounds=visual_bounds, time_panel=time_panel,
+                    timeline=timeline)[f"/view/{view_id}/VisualBounds2D"]
+            client.set_blueprint(new_bp, store_id=store_id)
+            while True:  # until the viewer shows the new layout
+                views = client.get_state().views
+                if not solo or [v.view_id for v in views] == [view_id]:
+                    break
+                if time.monotonic() > view_deadline + 5.0:
+                    raise fail(f"the viewer did not take the layout with {view!r} alone "
+                               f"(views: {[v.name for v in views]})")
+                time.sleep(0.25)
         # the first paint after a seek may still be fetching chunks: paint once, then keep
         client.take_screenshot(view_id, max_size=max_size)
         time.sleep(0.5)
         png = client.take_screenshot(view_id, max_size=max_size)
+        active = client.get_state().active_recording
+        if active != store_id:
+            raise fail(f"the viewer shows {active or 'no recording'}, not {store_id}")
         if not png.startswith(PNG_SIGNATURE):
             raise fail("the viewer returned no PNG")
         for report in (r for v in client.get_state().views for r in v.reports):
@@ -317,18 +366,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=1600)
     parser.add_argument("--height", type=int, default=1000)
     parser.add_argument("--timeline", default="sim_time")
-    parser.add_argument("--blueprint", default=None, help="a .rbl layout to use")
     parser.add_argument("--view", default=None, help="capture only this view (name/origin)")
+    parser.add_argument("--solo", action="store_true", help="show the view alone, full size")
+    parser.add_argument("--bounds", default=None, metavar="X0,X1,Y0,Y1",
+                        help="visual bounds of a 2D view")
+    parser.add_argument("--time-panel", default="collapsed",
+                        choices=("collapsed", "hidden", "expanded"))
     parser.add_argument("--max-size", type=int, default=None)
     parser.add_argument("--timeout-s", type=float, default=60.0)
     parser.add_argument("--no-isolate", action="store_true",
                         help="do not run the viewer in a private network namespace")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    bounds = None
+    if args.bounds:
+        try:
+            x0, x1, y0, y1 = (float(v) for v in args.bounds.split(","))
+        except ValueError:
+            parser.error(f"--bounds {args.bounds!r}: four numbers X0,X1,Y0,Y1")
+        bounds = ((x0, x1), (y0, y1))
     try:
         path = screenshot_recording(args.rrd, args.out_png, time_s=args.time_s, width=args.width,
-                                    height=args.height, blueprint=args.blueprint,
-                                    view=args.view, timeline=args.timeline,
+                                    height=args.height, view=args.view, solo=args.solo,
+                                    visual_bounds=bounds, time_panel=args.time_panel,
+                                    timeline=args.timeline,
                                     max_size=args.max_size,
                                     isolate_network=False if args.no_isolate else None,
                                     timeout_s=args.timeout_s)

@@ -100,9 +100,11 @@ class SecocError(MooseHilError):
     """A SecOC key that is missing, unreadable, malformed or too short (names its source)."""
 
 
-def _key_expectation() -> str:
-    return (f"expected at least {MIN_KEY_BYTES} bytes: {2 * MIN_KEY_BYTES}+ hex digits, "
-            f"or (key file only) {MIN_KEY_BYTES}+ raw bytes")
+def _key_expectation(source: str) -> str:
+    expected = f"expected at least {2 * MIN_KEY_BYTES} hex digits ({MIN_KEY_BYTES} bytes)"
+    if source.startswith("key file"):
+        expected += f" or at least {MIN_KEY_BYTES} raw bytes"
+    return expected
 
 
 def parse_hex_key(text: str, source: str) -> bytes:
@@ -111,14 +113,14 @@ def parse_hex_key(text: str, source: str) -> bytes:
     if digits[:2].lower() == "0x":
         digits = digits[2:]
     if not digits:
-        raise SecocError(f"SecOC key from {source} is empty; {_key_expectation()}")
+        raise SecocError(f"SecOC key from {source} is empty; {_key_expectation(source)}")
     if not set(digits) <= _HEX_DIGITS:
         bad = next(ch for ch in digits if ch not in _HEX_DIGITS)
         raise SecocError(f"SecOC key from {source} is not hex (character {bad!r}); "
-                         f"{_key_expectation()}")
+                         f"{_key_expectation(source)}")
     if len(digits) % 2:
         raise SecocError(f"SecOC key from {source} has an odd number of hex digits "
-                         f"({len(digits)}); {_key_expectation()}")
+                         f"({len(digits)}); {_key_expectation(source)}")
     key = bytes.fromhex(digits)
     _check_length(key, source)
     return key
@@ -127,7 +129,7 @@ def parse_hex_key(text: str, source: str) -> bytes:
 def _check_length(key: bytes, source: str) -> None:
     if len(key) < MIN_KEY_BYTES:
         raise SecocError(f"SecOC key from {source} is too short ({len(key)} bytes); "
-                         f"{_key_expectation()}")
+                         f"{_key_expectation(source)}")
 
 
 def load_key_file(path: str | os.PathLike[str]) -> bytes:
@@ -138,15 +140,15 @@ def load_key_file(path: str | os.PathLike[str]) -> bytes:
         size = path.stat().st_size
         if size > MAX_KEY_FILE_BYTES:
             raise SecocError(f"SecOC {source} is {size} bytes, too large for a key "
-                             f"(at most {MAX_KEY_FILE_BYTES}); {_key_expectation()}")
+                             f"(at most {MAX_KEY_FILE_BYTES}); {_key_expectation(source)}")
         content = path.read_bytes()
     except SecocError:
         raise
     except IsADirectoryError:
-        raise SecocError(f"SecOC {source}: is a directory; {_key_expectation()}") from None
+        raise SecocError(f"SecOC {source}: is a directory; {_key_expectation(source)}") from None
     except OSError as exc:
         raise SecocError(f"SecOC {source}: cannot read it ({exc.strerror or exc}); "
-                         f"{_key_expectation()}") from None
+                         f"{_key_expectation(source)}") from None
     stripped = bytes(content).strip()
     if stripped and set(stripped) <= _TEXT_BYTES:  # text: must be hex
         return parse_hex_key(stripped.decode("ascii"), source)

@@ -24,8 +24,6 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
-import os
-import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,8 +57,10 @@ class ControllerSettings:
     predictive_obstacle: bool = False
     """Move the observed obstacle edge to where it will be when the car gets there (off: the
     paper uses the observed position at planning time)."""
-    planner_thread_nice: int = 10
-    """Real time: the planner's worker thread runs this much nicer than the 1 kHz loop."""
+    planner_thread_nice: int = 0
+    """Real time: nice value of the planner's worker thread (the loop itself runs SCHED_FIFO or
+    at a negative nice where permitted; a positive value here starves the planner whenever
+    another process wants the CPU)."""
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
 
@@ -101,18 +101,12 @@ def plan_is_usable(plan: Plan) -> bool:
     return plan.status in _NEAR_CONVERGED and plan.max_violation <= _FEASIBILITY_TOL
 
 
-def _lower_priority(nice: int) -> None:
-    """Run the planner thread at a lower priority than the 1 kHz loop (Linux: per-thread nice).
-
-    On a loaded machine the follower must not wait behind a solve: a late plan is covered by
-    the previous one, a late command is not covered by anything.
-    """
-    if nice <= 0:
-        return
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
-    except (OSError, AttributeError) as exc:  # not Linux, or not permitted
-        log.info("could not lower the planner thread's priority: %s", exc)
+def _planner_thread_init(nice: int) -> None:
+    """The planner's worker thread: normal scheduling (it inherits the loop's real-time policy
+    otherwise), so the 1 kHz loop always preempts a solve; a late plan is covered by the
+    previous one, a late command by nothing."""
+    from bus_tools.realtime import normal_priority
+    normal_priority(nice)
 
 
 class Controller:
@@ -136,7 +130,7 @@ class Controller:
         self._worker_future: concurrent.futures.Future | None = None
         self._executor = (None if settings.synchronous else
                           concurrent.futures.ThreadPoolExecutor(
-                              1, thread_name_prefix="planner", initializer=_lower_priority,
+                              1, thread_name_prefix="planner", initializer=_planner_thread_init,
                               initargs=(settings.planner_thread_nice,)))
         self.last_output: FollowerOutput | None = None
         self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)

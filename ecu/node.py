@@ -157,6 +157,9 @@ class EcuNode:
         if self.controller is not None:
             return
         synchronous = mode != "realtime"
+        if not synchronous:
+            from bus_tools.realtime import raise_priority
+            log.info("ECU loop scheduling: %s", raise_priority())
         settings = replace(self.settings.controller, synchronous=synchronous)
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode

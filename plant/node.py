@@ -70,8 +70,8 @@ class PlantSettings:
     """Period of PLANT_STATUS and the environment frames before the run starts."""
     max_ticks: int = 60_000
     """Safety limit on the run's length (60 s simulated)."""
-    realtime_priority: int = 0
-    """Try SCHED_FIFO with this priority in real time (0: do not try)."""
+    realtime_priority: int = 10
+    """Real time: try SCHED_FIFO with this priority, else nice -5 (0: do not try)."""
     lockstep_resend_ms: float = 0.0
     """Lockstep: resend the state frame of a tick not answered within this wall time (0: never;
     the launcher sets 50 ms when faults can lose frames)."""
@@ -115,6 +115,7 @@ class PlantNode:
         self.latencies_us: list[float] = []
         self.jitter_us: list[float] = []
         self.command_timeouts = 0
+        self.scheduling = "normal"
         self.duplicate_answers = 0
         self.state_resends = 0
         self.late_commands = 0
@@ -333,14 +334,11 @@ class PlantNode:
             world.advance()
 
     def _try_realtime_priority(self) -> None:
-        prio = self.settings.realtime_priority
-        if prio <= 0:
+        if self.settings.realtime_priority <= 0:
             return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            log.info("plant runs with SCHED_FIFO priority %d", prio)
-        except (PermissionError, OSError, AttributeError) as exc:
-            log.info("SCHED_FIFO not permitted (%s): running with normal scheduling", exc)
+        from bus_tools.realtime import raise_priority
+        self.scheduling = raise_priority(self.settings.realtime_priority)
+        log.info("plant loop scheduling: %s", self.scheduling)
 
     def run(self) -> PlantResult:
         wall_start = time.perf_counter()
@@ -406,7 +404,7 @@ class PlantNode:
             "fallback": self.fallback,
             "end_reason": self.world.end_reason or ("max_ticks" if status == "finished" else
                                                     (error or status)),
-            "status": status, "ecu_state": self.ecu_state,
+            "status": status, "ecu_state": self.ecu_state, "scheduling": self.scheduling,
         }
         if self.jitter_us:
             summary["bus"]["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)

@@ -110,3 +110,24 @@ class TestUdpMulticastTwoProcesses:
         assert len(decoded) == len(lines) > 2 * summary["ticks"]
         assert "Unknown frame id" not in proc.stdout
         assert proc.stdout.count("PLANT_STATE(") == summary["ticks"]
+
+
+@needs_netns
+def test_ctrl_c_stops_both_nodes_and_still_writes_a_marked_summary(tmp_path):
+    import os
+    import signal
+    import time
+    summary = tmp_path / "summary.json"
+    proc = subprocess.Popen(
+        private_netns_command([MOOSE, "run", "--interface", "udp_multicast", "--scenario",
+                               "moving", "--summary", str(summary)]),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), start_new_session=True,
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(3.0)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole group
+    started = time.monotonic()
+    out, _ = proc.communicate(timeout=60)
+    assert time.monotonic() - started < 15, out
+    assert proc.returncode == 130, out
+    data = json.loads(summary.read_text())
+    assert data["interrupted"] is True and data["status"] == "aborted"
