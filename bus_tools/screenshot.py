@@ -23,6 +23,7 @@ import argparse
 import glob
 import logging
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -78,17 +79,23 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _tail(path: Path, n: int = 2000) -> str:
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _tail(path: Path, n: int = 1500) -> str:
     try:
-        return path.read_text(encoding="utf-8", errors="replace")[-n:]
+        text = _ANSI.sub("", path.read_text(encoding="utf-8", errors="replace"))
     except OSError:
         return ""
+    text = "\n".join(line for line in text.splitlines() if not line.startswith("  "))
+    return text[-n:]
 
 
 def _explain(log_text: str) -> str:
     low = log_text.lower()
-    if "no graphics adapter" in low or "no suitable adapter" in low or "vulkan" in low and "fail" in low:
-        return f"the viewer found no graphics adapter: {VULKAN_HINT}"
+    if any(m in low for m in ("no graphics adapter", "no suitable adapter",
+                              "failed to get render context", "failed to create wgpu")):
+        return f"the headless viewer found no usable graphics adapter (Vulkan): {VULKAN_HINT}"
     return "the headless rerun viewer failed"
 
 
@@ -114,7 +121,8 @@ def screenshot_recording(rrd_path: str | os.PathLike, out_png: str | os.PathLike
                          timeout_s: float = 60.0) -> Path:
     """Open ``rrd_path`` in a headless rerun viewer and save a screenshot to ``out_png``.
 
-    - ``time_s``: put the time cursor of ``timeline`` (a duration timeline, seconds) there;
+    - ``time_s``: put the time cursor of ``timeline`` there (seconds on a duration timeline
+      such as ``sim_time``, the number on a sequence timeline such as ``tick``);
       ``None``: at the end of the recording (the whole run drawn);
     - ``width`` x ``height``: the viewer's size in logical points (= pixels here: the headless
       viewer paints at 1 pixel per point);
@@ -212,10 +220,15 @@ def _solo_blueprint(current: dict[str, Any], view_id: str, *, visual_bounds, tim
     bp["/time_panel"] = {"TimePanelBlueprint": {"state": time_panel.capitalize(),
                                                 "play_state": "Paused", "timeline": timeline}}
     if visual_bounds is not None:
-        (x0, x1), (y0, y1) = visual_bounds
-        bp[f"{key}/VisualBounds2D"] = {"VisualBounds2D": {"range": {
-            "x_range": [x0, x1], "y_range": [y0, y1]}}}
+        bp.update(_bounds_entry(view_id, visual_bounds))
     return bp
+
+
+def _bounds_entry(view_id: str, visual_bounds) -> dict[str, Any]:
+    """The blueprint entry (JSON form) of a 2D view's visual bounds."""
+    (x0, x1), (y0, y1) = visual_bounds
+    return {f"/view/{view_id}/VisualBounds2D": {"VisualBounds2D": {"range": {
+        "x_range": [x0, x1], "y_range": [y0, y1]}}}}
 
 
 def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, view, solo, visual_bounds,
@@ -241,101 +254,114 @@ def _screenshot_here(rrd: Path, out: Path, *, time_s, width, height, view, solo,
         return ScreenshotError(f"{what}; viewer log:\n{text}" if text else what)
 
     try:
-        url = f"rerun+http://127.0.0.1:{port}/proxy"
-        deadline = time.monotonic() + timeout_s
-        while True:
-            if proc.poll() is not None:
-                raise fail(f"{_explain(_tail(viewer_log))} (exit {proc.returncode})")
-            try:
-                client = ViewerClient.connect(url)
-                client.get_state()
-                break
-            except Exception as exc:  # not listening yet
-                if time.monotonic() > deadline:
-                    raise fail(f"the headless rerun viewer did not answer within {timeout_s:g} s "
-                               f"({exc})") from exc
-                time.sleep(0.25)
-
-        while True:
-            state = client.get_state()
-            rec = next((r for r in state.recordings
-                        if any(t.name == timeline and t.end is not None for t in r.timelines)),
-                       None)
-            names = {t.name: t for t in rec.timelines} if rec else {}
-            if not state.loading and rec is not None:
-                store_id = rec.store_id
-                break
-            if time.monotonic() > deadline:
-                have = ", ".join(sorted({t.name for r in state.recordings
-                                         for t in r.timelines})) or "none"
-                raise fail(f"{rrd} did not load within {timeout_s:g} s (timeline {timeline!r} "
-                           f"missing? timelines: {have})")
-            time.sleep(0.25)
-        if rec.location:
-            client.set_location(rec.location)
-
-        tl = names[timeline]
-        if time_s is not None:
-            if tl.time_type == "duration":
-                client.set_time(timeline, duration=float(time_s), play_state="paused",
-                                recording=store_id)
-            else:
-                client.set_time(timeline, sequence=int(round(time_s)), play_state="paused",
-                                recording=store_id)
-        elif tl.time_type == "duration":
-            client.set_time(timeline, duration=int(tl.end) * 1e-9, play_state="paused",
-                            recording=store_id)
-        else:
-            client.set_time(timeline, sequence=int(tl.end), play_state="paused",
-                            recording=store_id)
-
-        view_id = None
-        if view is not None:
-            # the recording's layout may take a frame or two to show up
-            view_deadline = min(deadline, time.monotonic() + 5.0)
-            while True:
-                try:
-                    view_id = _find_view(client.get_state().views, view).view_id
-                    break
-                except ScreenshotError:
-                    if time.monotonic() > view_deadline:
-                        raise
-                    time.sleep(0.25)
-        if solo or visual_bounds is not None:
-            current = client.get_blueprint(store_id=store_id).blueprint
-            if solo:
-                new_bp = _solo_blueprint(current, view_id, visual_bounds=visual_bounds,
-                                         time_panel=time_panel, timeline=timeline)
-            else:
-                new_bp = dict(current)
-                new_bp[f"/view/{view_id}/VisualBounds2D"] = _solo_blueprint(
-                    current, view_id, visual_bounds=visual_bounds, time_panel=time_panel,
-                    timeline=timeline)[f"/view/{view_id}/VisualBounds2D"]
-            client.set_blueprint(new_bp, store_id=store_id)
-            while True:  # until the viewer shows the new layout
-                views = client.get_state().views
-                if not solo or [v.view_id for v in views] == [view_id]:
-                    break
-                if time.monotonic() > view_deadline + 5.0:
-                    raise fail(f"the viewer did not take the layout with {view!r} alone "
-                               f"(views: {[v.name for v in views]})")
-                time.sleep(0.25)
-        # the first paint after a seek may still be fetching chunks: paint once, then keep
-        client.take_screenshot(view_id, max_size=max_size)
-        time.sleep(0.5)
-        png = client.take_screenshot(view_id, max_size=max_size)
-        active = client.get_state().active_recording
-        if active != store_id:
-            raise fail(f"the viewer shows {active or 'no recording'}, not {store_id}")
-        if not png.startswith(PNG_SIGNATURE):
-            raise fail("the viewer returned no PNG")
-        for report in (r for v in client.get_state().views for r in v.reports):
-            log.warning("viewer: %s: %s", report.severity, report.summary)
-        out.write_bytes(png)
-        log.info("saved %s (%d bytes)", out, len(png))
-        return out
+        return _drive(client_cls=ViewerClient, proc=proc, port=port, fail=fail, rrd=rrd, out=out,
+                      time_s=time_s, view=view, solo=solo, visual_bounds=visual_bounds,
+                      time_panel=time_panel, timeline=timeline, max_size=max_size,
+                      timeout_s=timeout_s)
+    except ScreenshotError:
+        raise
+    except Exception as exc:  # the viewer went away mid-way, or refused a request
+        if proc.poll() is not None:
+            raise fail(f"{_explain(_tail(viewer_log))} (exit {proc.returncode})") from exc
+        raise fail(f"driving the headless viewer failed: {type(exc).__name__}: {exc}") from exc
     finally:
         _stop(proc)
+
+
+def _drive(*, client_cls, proc, port, fail, rrd, out, time_s, view, solo, visual_bounds, time_panel,
+           timeline, max_size, timeout_s) -> Path:
+    """Load, seek, lay out and capture, with a viewer listening on ``port``."""
+    ViewerClient = client_cls
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError("the viewer exited")
+        try:
+            client = ViewerClient.connect(url)
+            client.get_state()
+            break
+        except Exception as exc:  # not listening yet
+            if time.monotonic() > deadline:
+                raise fail(f"the headless rerun viewer did not answer within {timeout_s:g} s "
+                           f"({exc})") from exc
+            time.sleep(0.25)
+
+    while True:
+        state = client.get_state()
+        rec = next((r for r in state.recordings
+                    if any(t.name == timeline and t.end is not None for t in r.timelines)),
+                   None)
+        names = {t.name: t for t in rec.timelines} if rec else {}
+        if not state.loading and rec is not None:
+            store_id = rec.store_id
+            break
+        if time.monotonic() > deadline:
+            have = ", ".join(sorted({t.name for r in state.recordings
+                                     for t in r.timelines})) or "none"
+            raise fail(f"{rrd} did not load within {timeout_s:g} s (timeline {timeline!r} "
+                       f"missing? timelines: {have})")
+        time.sleep(0.25)
+    if rec.location:
+        client.set_location(rec.location)
+
+    view_id = None
+    if view is not None:
+        # the recording's layout may take a frame or two to show up
+        view_deadline = min(deadline, time.monotonic() + 5.0)
+        while True:
+            try:
+                view_id = _find_view(client.get_state().views, view).view_id
+                break
+            except ScreenshotError:
+                if time.monotonic() > view_deadline:
+                    raise
+                time.sleep(0.25)
+    if solo or visual_bounds is not None:
+        current = client.get_blueprint(store_id=store_id).blueprint
+        if solo:
+            new_bp = _solo_blueprint(current, view_id, visual_bounds=visual_bounds,
+                                     time_panel=time_panel, timeline=timeline)
+        else:
+            new_bp = {**current, **_bounds_entry(view_id, visual_bounds)}
+        client.set_blueprint(new_bp, store_id=store_id)
+        while True:  # until the viewer shows the new layout
+            views = client.get_state().views
+            if not solo or [v.view_id for v in views] == [view_id]:
+                break
+            if time.monotonic() > view_deadline + 5.0:
+                raise fail(f"the viewer did not take the layout with {view!r} alone "
+                           f"(views: {[v.name for v in views]})")
+            time.sleep(0.25)
+    tl = names[timeline]
+    if time_s is not None:
+        if tl.time_type == "duration":
+            client.set_time(timeline, duration=float(time_s), play_state="paused",
+                            recording=store_id)
+        else:
+            client.set_time(timeline, sequence=int(round(time_s)), play_state="paused",
+                            recording=store_id)
+    elif tl.time_type == "duration":
+        client.set_time(timeline, duration=int(tl.end) * 1e-9, play_state="paused",
+                        recording=store_id)
+    else:
+        client.set_time(timeline, sequence=int(tl.end), play_state="paused",
+                        recording=store_id)
+
+    # the first paint after a seek may still be fetching chunks: paint once, then keep
+    client.take_screenshot(view_id, max_size=max_size)
+    time.sleep(0.5)
+    png = client.take_screenshot(view_id, max_size=max_size)
+    active = client.get_state().active_recording
+    if active != store_id:
+        raise fail(f"the viewer shows {active or 'no recording'}, not {store_id}")
+    if not png.startswith(PNG_SIGNATURE):
+        raise fail("the viewer returned no PNG")
+    for report in (r for v in client.get_state().views for r in v.reports):
+        log.warning("viewer: %s: %s", report.severity, report.summary)
+    out.write_bytes(png)
+    log.info("saved %s (%d bytes)", out, len(png))
+    return out
 
 
 def _stop(proc: subprocess.Popen) -> None:
