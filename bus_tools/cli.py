@@ -48,6 +48,24 @@ def _add_recording_options(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer")
 
 
+def _add_secoc_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("command authentication (AUTOSAR SecOC style)")
+    group.add_argument("--secoc-key-file", metavar="PATH",
+                       help="key for the MAC of ECU_COMMAND (hex or >= 16 raw bytes); else "
+                            "$MOOSE_HIL_SECOC_KEY, else the development key")
+    group.add_argument("--no-secoc", action="store_true",
+                       help="switch the authentication of commands off (both nodes must agree)")
+
+
+def _secoc(args):
+    from .secoc import SecocConfig
+    cfg = SecocConfig.from_sources(key_file=args.secoc_key_file, enabled=not args.no_secoc)
+    if cfg.enabled and cfg.is_development_key:
+        log.warning("SecOC uses the built-in development key: anyone with this source can forge "
+                    "commands; give --secoc-key-file or MOOSE_HIL_SECOC_KEY for a real bench")
+    return cfg
+
+
 def _add_controller_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-backend", default="ipopt",
                         choices=("ipopt", "ipopt-tuned", "fatrop"),
@@ -153,7 +171,7 @@ def cmd_plant(args) -> int:
         lockstep_resend_ms=50.0 if (faults.drop or faults.corrupt) else 0.0,
         stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "plant" else None)
     injector = FaultInjector(faults, salt=1) if faults.any_frame_faults else None
-    node_bus = NodeBus(open_bus(config), "PLANT", faults=injector)
+    node_bus = NodeBus(open_bus(config), "PLANT", faults=injector, secoc=_secoc(args))
     recorder = _recorder_for(args, "plant")
     node = PlantNode(node_bus, scenario, settings, config, recorder=recorder)
     if recorder is not None:
@@ -204,7 +222,7 @@ def cmd_ecu(args) -> int:
                            stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None)
     planner = MotionPlanner(controller.planner, controller.solver)
     injector = FaultInjector(faults, salt=2) if faults.any_frame_faults else None
-    node_bus = NodeBus(open_bus(config), "ECU", faults=injector)
+    node_bus = NodeBus(open_bus(config), "ECU", faults=injector, secoc=_secoc(args))
     recorder = _recorder_for(args, "ecu")
     node = EcuNode(node_bus, settings, planner=planner, recorder=recorder)
     print(f"ecu: on {config['interface']}:{config['channel']}, planner {args.planner_backend}; "
@@ -333,6 +351,17 @@ def _launch(args, config: dict) -> int:
     if args.can_context:
         bus_args += ["--can-context", args.can_context]
     debug = ["--debug"] if args.debug else []
+    secoc_args: list[str] = []
+    if args.no_secoc:
+        secoc_args = ["--no-secoc"]
+    elif args.secoc_key_file:
+        secoc_args = ["--secoc-key-file", args.secoc_key_file]
+    elif not os.environ.get("MOOSE_HIL_SECOC_KEY"):
+        # a fresh random key per run: frames recorded in an earlier run cannot be replayed
+        key_file = workdir / "secoc.key"
+        key_file.touch(mode=0o600)
+        key_file.write_text(os.urandom(32).hex() + "\n")
+        secoc_args = ["--secoc-key-file", str(key_file)]
     summary_part = workdir / "summary.json"
     plant_trace, ecu_trace = workdir / "plant.npz", workdir / "ecu.npz"
     plans_file = workdir / "plans.json"
@@ -361,7 +390,8 @@ def _launch(args, config: dict) -> int:
                 [*_self_command(), *debug, "record", *bus_args, "--candump", args.candump,
                  "--ready-file", str(ready)], env=env)
             _wait_for_file(ready, procs["recorder"], 30.0)
-        ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, "--trace", str(ecu_trace),
+        ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, *secoc_args,
+                   "--trace", str(ecu_trace),
                    "--plans", str(plans_file), "--planner-backend", args.planner_backend,
                    "--report", str(ecu_report), *rec_args_ecu]
         if args.faults:
@@ -369,7 +399,8 @@ def _launch(args, config: dict) -> int:
         if args.predictive_obstacle:
             ecu_cmd.append("--predictive-obstacle")
         procs["ecu"] = subprocess.Popen(ecu_cmd, env=env)
-        plant_cmd = [*_self_command(), *debug, "plant", *bus_args, "--scenario", args.scenario,
+        plant_cmd = [*_self_command(), *debug, "plant", *bus_args, *secoc_args,
+                     "--scenario", args.scenario,
                      "--mode", args.mode, "--summary", str(summary_part),
                      "--trace", str(plant_trace), *rec_args_plant]
         if args.until_s is not None:
@@ -499,6 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--candump", metavar="PATH", help="log every frame in candump -L format")
     run.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     run.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
+    _add_secoc_options(run)
     _add_controller_options(run)
     run.set_defaults(func=cmd_run)
 
@@ -511,6 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--summary", metavar="PATH", help="write the run summary JSON")
     plant.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
     plant.add_argument("--plan-diagnostics", metavar="PATH", help="save ECU_PLAN_DIAG (json)")
+    _add_secoc_options(plant)
     plant.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     plant.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
     plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
@@ -525,6 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--recording-id", help="Rerun recording id shared with the plant")
     ecu.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
     ecu.add_argument("--plans", metavar="PATH", help="save every plan (json)")
+    _add_secoc_options(ecu)
     ecu.add_argument("--wait-for-plant-s", type=float, default=120.0)
     ecu.add_argument("--faults", metavar="SPEC", help="fault injection on the ECU's frames")
     ecu.add_argument("--report", metavar="PATH", help="save the ECU's own report (json)")

@@ -22,12 +22,14 @@ class NodeBus:
     """A DBC node (``ECU`` or ``PLANT``) on an open python-can bus."""
 
     def __init__(self, bus: can.BusABC, node: str, db=None, max_delta_counter: int = 1,
-                 faults=None) -> None:
+                 faults=None, secoc=None) -> None:
         self.bus = bus
         self.node = node
         self.db = db or load_database()
-        self.packer = Packer(self.db, node)
-        self.parser = Parser(self.db, node, max_delta_counter=max_delta_counter)
+        # secoc: a bus_tools.secoc.SecocConfig (None: the development key, False: off)
+        self.packer = Packer(self.db, node, secoc=secoc)
+        self.parser = Parser(self.db, node, max_delta_counter=max_delta_counter, secoc=secoc)
+        self.secoc = self.packer.secoc
         self.frames_sent = 0
         self.send_errors = 0
         self.faults = faults  # a bus_tools.faults.FaultInjector for this node's frames, or None
@@ -97,7 +99,8 @@ class NodeBus:
                 "rejected": self.parser.rejected,
                 "rejected_by_reason": {k: v for k, v in self.parser.rejected_by_reason.items()
                                        if v},
-                "own_frames_ignored": self.parser.own_frames}
+                "own_frames_ignored": self.parser.own_frames,
+                "secoc": self.secoc.summary if self.secoc is not None else "off"}
         if self.faults is not None:
             out["faults_applied"] = dict(self.faults.counts)
         return out
