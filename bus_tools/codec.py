@@ -244,6 +244,12 @@ class _FrameSpec:
             self.limits[signal.name] = _SignalLimits(
                 minimum=float(signal.minimum), maximum=float(signal.maximum),
                 tolerance=abs(float(signal.scale)) * 1e-6, unit=signal.unit or "")
+        # the fast path of _checked_value: plain in-range numbers of plain signals (no choices,
+        # no float32, not integer-only), checked with two comparisons at 1 kHz
+        self.fast_limits: dict[str, tuple[float, float]] = {
+            signal.name: (self.limits[signal.name].minimum, self.limits[signal.name].maximum)
+            for signal in message.signals
+            if not signal.choices and not signal.is_float and not _is_integer_signal(signal)}
 
     def _check_e2e_layout(self) -> None:
         crc = self.message.get_signal_by_name(E2E_CRC_SIGNAL)
@@ -402,6 +408,9 @@ class Packer:
 
 def _checked_value(spec: _FrameSpec, signal: DbcSignal, value: Any) -> Any:
     """The value to hand to cantools, or SignalValueError naming signal, limit and value."""
+    fast = spec.fast_limits.get(signal.name)
+    if fast is not None and type(value) is float and fast[0] <= value <= fast[1]:
+        return value  # NaN and infinities fail the comparison and take the full path below
     name = spec.name
     choices = signal.choices or {}
     if isinstance(value, str):
