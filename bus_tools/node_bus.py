@@ -52,8 +52,10 @@ class NodeBus:
             self.bus.send(msg)
         except can.CanOperationError as exc:
             self.send_errors += 1
-            raise BusUnavailableError(f"sending {msg.arbitration_id:#x} on the bus failed: "
-                                      f"{exc}") from exc
+            raise BusUnavailableError(
+                f"the CAN bus {self.bus.channel_info} went away mid-run: sending "
+                f"{msg.arbitration_id:#x} failed ({exc}); expected an interface that stays "
+                "up") from exc
         if count:
             self.frames_sent += 1
 
@@ -75,7 +77,8 @@ class NodeBus:
         try:
             msg = self.bus.recv(timeout_s)
         except can.CanOperationError as exc:
-            raise BusUnavailableError(f"receiving from the bus failed: {exc}") from exc
+            raise BusUnavailableError(f"the CAN bus {self.bus.channel_info} went away mid-run: "
+                                      f"receiving failed ({exc})") from exc
         if msg is None:
             return None
         return self.parser.parse(msg, time.monotonic_ns())

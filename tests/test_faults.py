@@ -143,3 +143,21 @@ def test_plant_that_dies_never_leaves_the_ecu_hanging(tmp_path):
     assert "error: the plant wrote no summary" in proc.stderr
     assert summary is None            # nothing half-written that looks complete
     assert elapsed < 60
+
+
+@needs_netns
+def test_a_bus_that_disappears_mid_run_is_an_error_with_a_marked_summary(tmp_path):
+    summary = tmp_path / "summary.json"
+    script = tmp_path / "gone.sh"
+    script.write_text(
+        f"{MOOSE} run --interface udp_multicast --scenario moving --summary {summary} "
+        f"> {tmp_path}/out.log 2>&1 &\npid=$!\nsleep 3.5\nip link set lo down\nwait $pid\n"
+        "exit $?\n")
+    proc = subprocess.run(private_netns_command(["sh", str(script)]), capture_output=True,
+                          text=True, timeout=120)
+    out = (tmp_path / "out.log").read_text()
+    assert proc.returncode == 1, out
+    assert "error: the CAN bus" in out and "went away mid-run" in out
+    assert "Traceback" not in out
+    data = json.loads(summary.read_text())
+    assert data["status"] == "aborted" and "went away" in data["error"]
