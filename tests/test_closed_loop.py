@@ -74,3 +74,13 @@ def test_near_standstill_hands_over_to_straight_line_braking():
     assert result.summary["end_reason"].startswith("nearly stopped")
     # no plan spent long in the solver
     assert result.summary["plans"]["solve_ms_max"] < 1000.0
+
+
+def test_predictive_obstacle_option_exploits_the_walking_moose_and_stays_safe(runs):
+    from ecu.controller import ControllerSettings
+    predictive = run_closed_loop(BUILTIN_SCENARIOS["moving"],
+                                 ControllerSettings(predictive_obstacle=True)).summary
+    observed = runs["moving"].summary
+    assert predictive["v_at_obstacle_kmh"] < observed["v_at_obstacle_kmh"] - 1.0
+    assert predictive["min_obstacle_clearance_m"] >= 0.0 and not predictive["collision"]
+    assert not predictive["off_road"]
