@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,8 +107,24 @@ class NodeRecorder:
             return
         self._logged_rows = len(node.trace_rows)
         cols = _columns(PLANT_TRACE_FIELDS, rows)
+        self._add_rates(cols)
         self._guard(recording.log_columns, self.rec, cols, applied_inputs=True)
         self._guard(recording.log_scene_columns, self.rec, cols, self.scenario, final=final)
+
+    def _add_rates(self, cols: dict) -> None:
+        """Frames per second of each message the plant receives, one value per chunk."""
+        t_now = float(cols["time_s"][-1])
+        previous = getattr(self, "_rate_base", None)
+        for name in [c for c in cols if c.startswith("rx_")]:
+            count = float(cols[name][-1])
+            if previous is not None and t_now > previous[0]:
+                rate = (count - previous[1].get(name, 0.0)) / (t_now - previous[0])
+            else:
+                rate = math.nan
+            cols[f"rate_{name[3:]}_hz"] = np.full(len(cols["time_s"]), rate)
+        self._rate_base = (t_now, {c: float(cols[c][-1]) for c in cols if c.startswith("rx_")})
+        for name in [c for c in cols if c.startswith("rx_")]:
+            del cols[name]
 
     # -- ECU -------------------------------------------------------------------------------------
     def on_ecu_step(self, node) -> None:

@@ -137,6 +137,8 @@ SIGNALS: dict[str, Signal] = {
     "frames_received": Signal("bus/frames_received", name="frames received"),
     "command_timeouts": Signal("bus/command_timeouts", name="command timeouts"),
     "tick_jitter_us": Signal("bus/tick_jitter_us", name="plant tick jitter"),
+    **{f"rate_{m}_hz": Signal(f"bus/rate/{m}_hz", name=f"{m} frames per second")
+       for m in ("ECU_COMMAND", "ECU_REFERENCE", "ECU_PLAN_DIAG", "ECU_STATUS")},
 }
 """Column name -> entity. Columns not listed are logged under ``extra/<name>``."""
 

@@ -45,7 +45,10 @@ PLANT_TRACE_FIELDS = (
     "omega_1", "omega_2", "omega_3", "omega_4", "alpha_1", "alpha_2", "alpha_3", "alpha_4",
     "Fz_1", "Fz_2", "Fz_3", "Fz_4", "vx_dot", "vy_dot",
     "steer_rate", "T_1", "T_2", "T_3", "T_4", "obstacle_edge", "latency_us", "command_age_ticks",
+    "tick_jitter_us", "frames_received", "rejected",
+    *(f"rx_{name}" for name in ("ECU_COMMAND", "ECU_REFERENCE", "ECU_PLAN_DIAG", "ECU_STATUS")),
 )
+RX_MESSAGES = ("ECU_COMMAND", "ECU_REFERENCE", "ECU_PLAN_DIAG", "ECU_STATUS")
 PERCEPTION_PERIOD_TICKS = 20
 STATUS_PERIOD_TICKS = 100
 FALLBACK_BRAKE_SHARE = 0.8
@@ -127,6 +130,7 @@ class PlantNode:
         self._road_index = 0
         self._command_for_tick: int | None = None
         self._latency_of_last = math.nan
+        self._last_jitter_us = math.nan
 
     # -- frames out ----------------------------------------------------------------------------
     def _send_status(self, run_state: str) -> None:
@@ -225,12 +229,15 @@ class PlantNode:
         s = self.world.sample()
         u = self.world.u
         obs = self.world.observe_obstacle()
+        accepted = self.nb.parser.accepted
         self.trace_rows.append((
             s.tick, self.world.time_s, s.s, s.e, s.dpsi, s.vx, s.vy, s.r, s.delta, *s.omega,
             *s.alpha, *s.fz, s.vx_dot, s.vy_dot, u[0], u[1], u[2], u[3], u[4],
             obs.edge_m if obs else math.nan,
             self._latency_of_last if self._last_command_tick == s.tick else math.nan,
-            s.tick - self._last_command_tick))
+            s.tick - self._last_command_tick, self._last_jitter_us,
+            self.nb.frames_received, self.nb.parser.rejected,
+            *(accepted.get(name, 0) for name in RX_MESSAGES)))
         if self.recorder is not None:
             self.recorder.on_plant_tick(self)
 
@@ -311,7 +318,8 @@ class PlantNode:
             if now < deadline:  # absolute deadlines: no drift however long a tick took
                 for decoded in self.nb.recv_until(deadline):
                     self._handle(decoded)
-            self.jitter_us.append((time.monotonic_ns() - deadline) * 1e-3)
+            self._last_jitter_us = (time.monotonic_ns() - deadline) * 1e-3
+            self.jitter_us.append(self._last_jitter_us)
             if k % PERCEPTION_PERIOD_TICKS == 0:
                 self._send_environment()
             if k % STATUS_PERIOD_TICKS == 0:

@@ -131,3 +131,24 @@ def test_ctrl_c_stops_both_nodes_and_still_writes_a_marked_summary(tmp_path):
     assert proc.returncode == 130, out
     data = json.loads(summary.read_text())
     assert data["interrupted"] is True and data["status"] == "aborted"
+
+
+@needs_netns
+def test_the_main_job_writes_one_recording_of_both_nodes_and_the_figures(tmp_path):
+    from bus_tools.recording import verify_rrd
+    rrd, figures = tmp_path / "run.rrd", tmp_path / "fig"
+    summary = run_cross_process(tmp_path, "moving", "lockstep", "--rrd", str(rrd),
+                                "--figures", str(figures))
+    saved = verify_rrd(rrd)
+    assert {"sim_time", "tick"} <= set(saved["timelines"])
+    entities = set(saved["entities"])
+    for entity in ("/vehicle/speed_kmh", "/command/T_1_Nm", "/actuator/T_1_Nm",   # plant part
+                   "/follower/lambda", "/reference/theta_s_deg", "/planner/solve_ms",  # ECU part
+                   "/scene/moose", "/scene/car/footprint", "/scene/plan/latest",
+                   "/bus/latency_us", "/bus/rate/ECU_COMMAND_hz", "/bus/tick_jitter_us"):
+        assert entity in entities, entity
+    speed = saved["scalar_at"]("vehicle/speed_kmh", "s_mm", 20_000)
+    assert speed == pytest.approx(summary["v_at_obstacle_kmh"], abs=0.5)
+    assert len(saved["recordings"]) == 1
+    assert sorted(p.name for p in figures.glob("*.png")) == [
+        "angles.png", "path.png", "planner.png", "velocity.png", "yaw.png"]
