@@ -76,15 +76,18 @@ wd="$(cat /work-out/@CTL@/guest-path)"
 mount -t proc proc /newroot/proc || fail "mount proc"
 mount -t sysfs sys /newroot/sys || fail "mount sys"
 mount -t devtmpfs dev /newroot/dev || fail "mount dev"
-mount -t tmpfs -o mode=1777 tmp /newroot/tmp || fail "mount tmp"
-mount -t tmpfs run /newroot/run 2>/dev/null
+# the host's /tmp stays visible (read-only, like the rest): a checkout or a test's folder may
+# live there (CI clones into one). The guest's writable scratch space is a tmpfs under /run.
+mount -t tmpfs -o mode=1777 run /newroot/run || fail "mount run"
+mkdir -p /newroot/run/moose-tmp && chmod 1777 /newroot/run/moose-tmp
 mkdir -p "/newroot$wd" && mount -o bind /work-out "/newroot$wd" || fail "bind $wd"
 ip link add dev vcan0 type vcan || chroot /newroot ip link add dev vcan0 type vcan
 ip link set dev vcan0 mtu 72 || chroot /newroot ip link set dev vcan0 mtu 72
 ip link set dev vcan0 up || chroot /newroot ip link set dev vcan0 up
 ip link set dev lo up
 echo "@MARK_READY@ $(cat /sys/class/net/vcan0/mtu 2>/dev/null)"
-chroot /newroot /usr/bin/env -i PATH="@GUEST_PATH@" HOME=/tmp TMPDIR=/tmp TERM=dumb \
+chroot /newroot /usr/bin/env -i PATH="@GUEST_PATH@" HOME=/run/moose-tmp \
+    TMPDIR=/run/moose-tmp TERM=dumb \
     LANG=C.UTF-8 PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 MOOSE_HIL_VM=1 \
     /bin/sh -c 'cd "$1" && exec /bin/sh "$1/@CTL@/command.sh"' sh "$wd"
 rc=$?
@@ -467,8 +470,9 @@ def run_in_vm(command: str, *, timeout_s: float = 300, workdir: Path,
     """Boot the VM, run ``command`` with ``sh`` in ``workdir`` (on real vcan0), power off.
 
     Inside: root is the host's root (read-only, 9p), ``workdir`` is writable at its host
-    path and is the current directory, /tmp is a tmpfs, vcan0 is up with MTU 72 (CAN FD),
-    ``HOME=/tmp``, ``PYTHONDONTWRITEBYTECODE=1``, ``MOOSE_HIL_VM=1``. The command's output
+    path and is the current directory, ``TMPDIR`` and ``HOME`` are a tmpfs
+    (/run/moose-tmp; the host's /tmp stays visible read-only), vcan0 is up with MTU 72
+    (CAN FD), ``PYTHONDONTWRITEBYTECODE=1``, ``MOOSE_HIL_VM=1``. The command's output
     goes to the console, returned in :attr:`VmResult.console`. A guest still running after
     ``timeout_s`` is killed (``timed_out=True``, ``returncode=None``).
     """

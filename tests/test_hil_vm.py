@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 SCRIPT = """
 set -u
-export RERUN_ANALYTICS=0 PYTHONDONTWRITEBYTECODE=1 HOME=/tmp
+export RERUN_ANALYTICS=0 PYTHONDONTWRITEBYTECODE=1
 candump -L vcan0 > capture.log 2> candump.err &
 dump=$!
 i=0
