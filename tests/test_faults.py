@@ -161,3 +161,38 @@ def test_a_bus_that_disappears_mid_run_is_an_error_with_a_marked_summary(tmp_pat
     assert "Traceback" not in out
     data = json.loads(summary.read_text())
     assert data["status"] == "aborted" and "went away" in data["error"]
+
+
+@needs_netns
+@pytest.mark.parametrize("victim", ["ecu", "plant"])
+def test_sigkill_of_one_node_never_leaves_the_other_hanging(tmp_path, victim):
+    summary = tmp_path / "summary.json"
+    script = tmp_path / "kill.sh"
+    bus = "--interface udp_multicast"
+    script.write_text(f"""
+{MOOSE} ecu {bus} --report {tmp_path}/ecu.json > {tmp_path}/ecu.log 2>&1 &
+ecu=$!
+{MOOSE} plant {bus} --scenario straight --mode realtime --summary {summary} \\
+    > {tmp_path}/plant.log 2>&1 &
+plant=$!
+sleep 4
+kill -9 ${victim}
+start=$(date +%s)
+wait $ecu; echo "ecu=$?"
+wait $plant; echo "plant=$?"
+echo "took=$(( $(date +%s) - start ))"
+""")
+    proc = subprocess.run(private_netns_command(["sh", str(script)]), capture_output=True,
+                          text=True, timeout=120)
+    lines = dict(line.split("=") for line in proc.stdout.split() if "=" in line)
+    assert int(lines["took"]) <= 8, proc.stdout
+    if victim == "ecu":
+        assert lines["ecu"] == "137" and lines["plant"] == "0", proc.stdout
+        data = json.loads(summary.read_text())
+        assert data["fallback_engaged"] and "ECU_COMMAND" in data["fallback"]["reason"]
+        assert data["status"] == "finished"
+    else:
+        assert lines["plant"] == "137" and lines["ecu"] == "0", proc.stdout
+        assert not summary.exists()
+        report = json.loads((tmp_path / "ecu.json").read_text())
+        assert report["safe_state"] is True and report["end_reason"] == "plant silent"

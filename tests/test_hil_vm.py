@@ -29,6 +29,12 @@ while ! grep -qE '^ +vcan0 .* raw *$' /proc/net/can/rcvlist_all 2>/dev/null; do
 done
 @MOOSE@ run --scenario straight --mode lockstep --until-s 2.5 --summary summary.json > run.out 2>&1
 rc=$?
+# a channel that does not exist, and one that is down: clear errors, exit 1
+@MOOSE@ ecu --interface socketcan --channel vcan9 --wait-for-plant-s 1 > vcan9.out 2>&1
+echo "$?" > vcan9.rc
+ip link add dev vcan8 type vcan && ip link set dev vcan8 mtu 72
+@MOOSE@ ecu --interface socketcan --channel vcan8 --wait-for-plant-s 1 > vcan8.out 2>&1
+echo "$?" > vcan8.rc
 sleep 0.5
 kill -INT $dump
 wait $dump
@@ -89,3 +95,10 @@ def test_ecu_and_plant_on_real_vcan0_decode_with_cantools(tmp_path, capsys):
     assert names["PLANT_STATE"] == summary["ticks"]
     assert names["ECU_COMMAND"] == names["PLANT_STATE"], (names, summary["bus"])
     assert names["ECU_PLAN_DIAG"] >= 1
+
+    # bad channels on real SocketCAN: named, with what was expected, no traceback
+    for channel, needle in (("vcan9", "does not exist"), ("vcan8", "down")):
+        out = (tmp_path / f"{channel}.out").read_text()
+        assert (tmp_path / f"{channel}.rc").read_text().strip() == "1", out
+        assert f"error: CAN channel '{channel}'" in out and needle in out, out
+        assert "Traceback" not in out
