@@ -127,7 +127,11 @@ def bench_planner(backend: str, repetitions: int) -> dict:
     for ours, theirs in zip(runs[0], base_runs[0]):
         if ours["usable"] and theirs["usable"]:
             rel.append(abs(ours["objective"] - theirs["objective"]) / abs(theirs["objective"]))
-    budget_missed = 0
+    # a plan misses when its solve takes longer than driving the 2 m before its start
+    budgets_ms = [2.0 / max(float(np.sqrt(max(prob["state"][2], 1.0))), 0.1) * 1e3
+                  for prob in problems]
+    budget_missed = int(max(sum(1 for r, b in zip(run, budgets_ms) if r["solve_ms"] > b)
+                            for run in runs))
     return {
         "baseline": "casadi Opti (MX) + IPOPT defaults (MUMPS), warm primal start",
         "backend": backend, "plans": len(problems),
@@ -136,6 +140,8 @@ def bench_planner(backend: str, repetitions: int) -> dict:
         "baseline_solve_ms_max": float(max(base_solve)),
         "speedup_vs_baseline": base_med / med if med > 0 else 0.0,
         "missed": budget_missed,
+        "baseline_missed": int(sum(1 for r, b in zip(base_runs[0], budgets_ms)
+                                   if r["solve_ms"] > b)),
         "iterations_median": float(np.median([r["iterations"] for r in runs[0]])),
         "baseline_iterations_median": float(np.median([r["iterations"] for r in base_runs[0]])),
         "objective_rel_diff_median": float(np.median(rel)) if rel else float("nan"),

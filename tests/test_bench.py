@@ -1,0 +1,39 @@
+"""The benchmark runs and writes its contract (speeds are reported, never asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+MOOSE = str(Path(sys.executable).with_name("moose-hil"))
+
+CONTRACT = {
+    "planner": ("baseline", "backend", "plans", "solve_ms_median", "solve_ms_p99", "solve_ms_max",
+                "baseline_solve_ms_median", "speedup_vs_baseline", "missed",
+                "iterations_median"),
+    "follower": ("step_us_median", "step_us_p99"),
+    "plant": ("tick_us_median", "tick_us_p99"),
+    "loop": ("realtime_factor_lockstep", "latency_us_p50", "latency_us_p99", "late_commands",
+             "ticks"),
+}
+
+
+def test_bench_quick_writes_the_contract(tmp_path):
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([MOOSE, "bench", "--quick", "--json", str(out)], capture_output=True,
+                          text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert isinstance(data["machine"], str) and "cores" in data["machine"]
+    for section, keys in CONTRACT.items():
+        for key in keys:
+            assert key in data[section], (section, key)
+    planner = data["planner"]
+    assert planner["plans"] >= 60  # every plan of the four scenarios
+    assert planner["speedup_vs_baseline"] == planner["baseline_solve_ms_median"] / \
+        planner["solve_ms_median"]
+    assert planner["objective_rel_diff_median"] < 1e-4   # the same plans, not just fast ones
+    assert data["follower"]["step_us_median"] > 0 and data["plant"]["tick_us_median"] > 0
+    assert "speed-up vs baseline" in proc.stdout
