@@ -31,18 +31,6 @@ class _Segment:
 
 
 @dataclass(frozen=True)
-class _Obstacle:
-    from_s_m: float
-    to_s_m: float
-    edge_m: float
-    speed_mps: float
-    observed_time_s: float = 0.0
-
-    def edge_at(self, time_s: float) -> float:
-        return self.edge_m - self.speed_mps * (time_s - self.observed_time_s)
-
-
-@dataclass(frozen=True)
 class RoadView:
     """The road and obstacle as the ECU learnt them from the bus, in the shape the recording's
     scene code reads (the ECU never sees the scenario)."""
@@ -50,7 +38,8 @@ class RoadView:
     curvature: tuple
     road_half_width_m: float
     end_s_m: float
-    obstacle: _Obstacle | None
+    obstacle: object
+    """An ``ecu.constraints.ObstacleKnowledge`` (span, edge, speed, ``edge_at(t)``) or None."""
     name: str = "from the bus"
 
     def kappa_at(self, s_m: float) -> float:
@@ -62,10 +51,7 @@ class RoadView:
 def road_view(road, obstacle, end_s_m: float) -> RoadView:
     segments = tuple(_Segment(s, k) for s, k in zip(road.segment_starts_m,
                                                     road.segment_kappa_per_m))
-    obs = None if obstacle is None else _Obstacle(obstacle.from_s_m, obstacle.to_s_m,
-                                                  obstacle.edge_m, obstacle.speed_mps,
-                                                  obstacle.observed_time_s)
-    return RoadView(segments, road.emax_m, end_s_m, obs)
+    return RoadView(segments, road.emax_m, end_s_m, obstacle)
 
 
 def _columns(fields, rows) -> dict[str, np.ndarray]:
