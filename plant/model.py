@@ -15,7 +15,7 @@ each tick (piecewise constant along the road; within one 1 ms tick the car cover
 
 Integration: RK4 with internal sub-steps chosen from the speed. The stiffest mode is the wheel
 spin near free rolling, with eigenvalue about -Re^2 C_kappa / (I_w vx) ~ -7400/vx 1/s: one 1 ms
-step at 25 m/s (lambda*h ~ 0.3), sixteen near 1 m/s. After every sub-step wheel speeds are
+step at 25 m/s (lambda*h ~ 0.3), eight near 1 m/s. After every sub-step wheel speeds are
 clamped at 0: a brake can lock a wheel but never spin it backwards.
 
 Pure maths: time (the step) is an argument; no clock is read here.
@@ -23,9 +23,15 @@ Pure maths: time (the step) is an argument; no clock is read here.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
+import shutil
+import subprocess
+import tempfile
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -148,9 +154,54 @@ def _rhs(params: VehicleParams, x, u, kappa_road):
 # the heaviest braked front load (~7 kN): about 7400/vx 1/s for Table 2's parameters.
 _WHEEL_STIFFNESS_TIMES_SPEED = 7400.0
 # RK4 sub-step sizes are chosen so that lambda * h stays below this (RK4's stability limit on the
-# real axis is 2.78; 0.5 keeps the local error of the wheel mode small too).
-_MAX_LAMBDA_H = 0.5
+# real axis is 2.78; 1.0 keeps the wheel mode accurate: the adaptive run agrees with a
+# 32-sub-step reference within 2e-4 in s, e, dpsi, vx, vy, r, delta down to 5 m/s, a test).
+_MAX_LAMBDA_H = 1.0
 SUBSTEP_CHOICES = (1, 2, 4, 8, 16, 32)
+# Variants compiled to C (CasADi code generation + gcc, cached on disk): 5x faster than CasADi's
+# SX virtual machine. 32 sub-steps are only needed below about 0.5 m/s, after every run ends.
+COMPILED_SUBSTEPS = (1, 2, 4, 8, 16)
+CACHE_ENV = "MOOSE_HIL_CACHE"
+NO_COMPILE_ENV = "MOOSE_HIL_NO_COMPILE"
+
+
+def compiled_function(fn: ca.Function) -> ca.Function | None:
+    """``fn`` compiled to a shared library (cached by the hash of its C code), or None when
+    no C compiler works here (the caller keeps the interpreted function)."""
+    if os.environ.get(NO_COMPILE_ENV) == "1":
+        return None
+    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if compiler is None:
+        log.info("no C compiler: the plant runs on CasADi's virtual machine (slower)")
+        return None
+    generator = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    generator.add(fn)
+    source = generator.dump()
+    digest = hashlib.sha256(source.encode()).hexdigest()[:16]
+    cache = Path(os.environ.get(CACHE_ENV, Path.home() / ".cache" / "moose-hil")) / "plant"
+    library = cache / f"{fn.name()}-{digest}.so"
+    try:
+        if not library.exists():
+            _compile(compiler, fn.name(), source, cache, library)
+    except (OSError, RuntimeError) as exc:  # read-only cache, compiler failure
+        log.warning("compiling %s failed, keeping the interpreted function: %s", fn.name(), exc)
+        return None
+    return ca.external(fn.name(), str(library))
+
+
+def _compile(compiler: str, name: str, source: str, cache: Path, library: Path) -> None:
+    """Build the library in a temporary folder of the cache and move it into place."""
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        c_file = Path(tmp) / f"{name}.c"
+        c_file.write_text(source)
+        built = Path(tmp) / "lib.so"
+        log.info("compiling %s (once per machine, cached in %s)", name, cache)
+        proc = subprocess.run([compiler, "-O1", "-shared", "-fPIC", "-o", str(built),
+                               str(c_file)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(proc.stderr[-500:])
+        os.replace(built, library)  # atomic: a concurrent process sees all or nothing
 
 
 @dataclass
@@ -160,13 +211,15 @@ class PlantModel:
     ``tick(x, u, kappa, dt)`` integrates one tick of length ``dt`` seconds with RK4 and returns
     ``(x_next, y_next)`` with the outputs of ``OUTPUT_NAMES`` at the new state. The number of
     RK4 sub-steps follows the speed: the wheel-spin mode stiffens as 1/vx, so one sub-step per
-    1 ms tick is accurate at 90 km/h and 16 are needed near 1 m/s.
+    1 ms tick is accurate at 90 km/h and 8 are needed near 1 m/s.
     """
 
     params: VehicleParams = VehicleParams()
     """Vehicle parameters (Table 2)."""
     fixed_substeps: int | None = None
     """Force this many RK4 sub-steps per tick (None: chosen from the speed, see ``substeps_for``)."""
+    compiled: bool = True
+    """Evaluate the tick as compiled C where a compiler exists (identical results, 5x faster)."""
 
     @cached_property
     def rhs_function(self) -> ca.Function:
@@ -231,7 +284,10 @@ class PlantModel:
         # instead of ~50-90 us for converting arguments to DM and back
         evs = self._evaluators
         if substeps not in evs:
-            buffer, evaluate = self.tick_function(substeps).buffer()
+            fn = self.tick_function(substeps)
+            if self.compiled and substeps in COMPILED_SUBSTEPS:
+                fn = compiled_function(fn) or fn
+            buffer, evaluate = fn.buffer()
             io = self._io
             for i, name in enumerate(("x", "u", "kappa", "dt")):
                 buffer.set_arg(i, memoryview(io[name]))
@@ -244,7 +300,7 @@ class PlantModel:
         """Build every sub-step variant now: building one takes tens of milliseconds, which a
         real-time loop must not spend when the speed first crosses a threshold."""
         for n in ([self.fixed_substeps] if self.fixed_substeps else SUBSTEP_CHOICES):
-            self._evaluator(n)
+            self._evaluator(n)  # compiles (or loads from the disk cache) where it can
 
     def tick(self, x: np.ndarray, u: np.ndarray, kappa: float, dt_s: float
              ) -> tuple[np.ndarray, np.ndarray]:

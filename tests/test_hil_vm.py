@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 SCRIPT = """
 set -u
-export RERUN_ANALYTICS=0 PYTHONDONTWRITEBYTECODE=1
+export RERUN_ANALYTICS=0 PYTHONDONTWRITEBYTECODE=1 MOOSE_HIL_CACHE=@CACHE@
 candump -L vcan0 > capture.log 2> candump.err &
 dump=$!
 i=0
@@ -52,7 +52,12 @@ def test_ecu_and_plant_on_real_vcan0_decode_with_cantools(tmp_path, capsys):
     if shutil.which("candump") is None:
         pytest.skip("candump missing (Debian: apt-get install can-utils)")
     moose = str(Path(sys.executable).with_name("moose-hil"))
-    script = SCRIPT.replace("@MOOSE@", moose)
+    # the plant's compiled tick functions, built here: compiling under TCG would take minutes
+    from plant.model import PlantModel
+    PlantModel().prepare()
+    import os
+    cache = os.environ.get("MOOSE_HIL_CACHE", str(Path.home() / ".cache" / "moose-hil"))
+    script = SCRIPT.replace("@MOOSE@", moose).replace("@CACHE@", cache)
     t0 = time.monotonic()
     if on_host:
         import subprocess
