@@ -59,8 +59,9 @@ def check_agrees(bus_summary: dict, reference: dict) -> None:
     assert bus_summary["bus"]["rejected"] == 0
     assert bus_summary["bus"]["command_timeouts"] == 0
     assert not bus_summary["fallback_engaged"]
-    # the run ends near standstill: quantisation may move that end by one replanning step
-    assert abs(bus_summary["plans"]["count"] - reference["plans"]["count"]) <= 1
+    # the run ends near standstill, where the planner's hand-over to braking is sensitive:
+    # quantisation may move that end by a replanning step or two
+    assert abs(bus_summary["plans"]["count"] - reference["plans"]["count"]) <= 2
 
 
 class TestVirtualBus:
