@@ -13,6 +13,9 @@ import math
 from dataclasses import dataclass, field
 
 WHEELS = range(4)
+# module-level aliases: the step runs at 1 kHz and attribute look-ups are a fair share of it
+_cos, _sin, _atan, _atan2, _tanh, _exp, _sqrt = (math.cos, math.sin, math.atan, math.atan2,
+                                                 math.tanh, math.exp, math.sqrt)
 
 
 @dataclass(frozen=True)
@@ -85,7 +88,7 @@ class FollowerState:
     initialised: bool = False
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Measurement:
     """The vehicle variables the follower uses (from the bus, or the plant in process)."""
 
@@ -100,7 +103,7 @@ class Measurement:
     fz: tuple[float, float, float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class FollowerOutput:
     steer_rate_radps: float
     brake_torque_nm: tuple[float, float, float, float]
@@ -143,22 +146,23 @@ def follower_step(params: FollowerParams, state: FollowerState, meas: Measuremen
                   av: float, a_perp: float, sigma: float, dt_s: float) -> FollowerOutput:
     """One sample of the follower; updates ``state`` in place and returns the command."""
     p = params
+    mux, muy, by, cy, lx, ly = p.mux, p.muy, p.by, p.cy, p.lx_m, p.ly_m
     vx = max(meas.vx, p.min_speed_mps)
     deltas = (meas.delta, meas.delta, 0.0, 0.0)
 
     # Step 1: centre-of-mass reference (20)-(23)
-    theta_s = math.atan2(p.k_ellipse**2 * a_perp, av) + sigma
+    theta_s = _atan2(p.k_ellipse**2 * a_perp, av) + sigma
     theta_v = theta_s - meas.dpsi
-    cos_v, sin_v = math.cos(theta_v), math.sin(theta_v)
+    cos_v, sin_v = _cos(theta_v), _sin(theta_v)
 
     # Step 2: per-wheel directions (27)
-    px = [math.cos(theta_v - deltas[i]) for i in WHEELS]
-    py = [math.sin(theta_v - deltas[i]) for i in WHEELS]
+    px = [_cos(theta_v - deltas[i]) for i in WHEELS]
+    py = [_sin(theta_v - deltas[i]) for i in WHEELS]
 
     # Step 3: desired lumped rear slip angle (30), (33)
     fz_rear = meas.fz[2] + meas.fz[3]
-    mux_r, muy_r = p.mux[2], p.muy[2]
-    fy_star_rear = fz_rear * muy_r * math.sin(math.atan2(muy_r * py[2], mux_r * px[2]))
+    mux_r, muy_r = mux[2], muy[2]
+    fy_star_rear = fz_rear * muy_r * _sin(_atan2(muy_r * py[2], mux_r * px[2]))
     alpha_star_rear = inverse_tyre(fy_star_rear, fz_rear, muy_r, p.b_star_rear, p.c_star_rear)
 
     if not state.initialised:
@@ -168,7 +172,7 @@ def follower_step(params: FollowerParams, state: FollowerState, meas: Measuremen
     # Step 4: desired yaw moment (34), filter integrated exactly over the step
     alpha_des_rate = (alpha_star_rear - state.alpha_des_rear) / p.tau_rear_s
     state.alpha_des_rear += (alpha_star_rear - state.alpha_des_rear) * (
-        1.0 - math.exp(-dt_s / p.tau_rear_s))
+        1.0 - _exp(-dt_s / p.tau_rear_s))
     rear_lateral = meas.vy - p.lr_m * meas.r
     beta_e = -state.alpha_des_rear - rear_lateral / vx
     beta_e_dot = -alpha_des_rate - meas.vy_dot / vx + rear_lateral * meas.vx_dot / vx**2
@@ -180,26 +184,26 @@ def follower_step(params: FollowerParams, state: FollowerState, meas: Measuremen
     mz_est = 0.0
     for i in WHEELS:
         fz_i = meas.fz[i]
-        fy0[i] = p.muy[i] * fz_i * math.sin(p.cy[i] * math.atan(p.by[i] * meas.alpha[i]))
+        fy0[i] = muy[i] * fz_i * _sin(cy[i] * _atan(by[i] * meas.alpha[i]))
         fx_i = state.brake_torque_nm[i] / p.wheel_radius_m                          # (25b) T/Re
-        usage = fx_i / (p.mux[i] * fz_i) if fz_i > 1.0 else 0.0
-        fy_i = fy0[i] * math.sqrt(max(1.0 - usage * usage, 0.0))                    # (25c)
-        cd, sd = math.cos(deltas[i]), math.sin(deltas[i])
+        usage = fx_i / (mux[i] * fz_i) if fz_i > 1.0 else 0.0
+        fy_i = fy0[i] * _sqrt(max(1.0 - usage * usage, 0.0))                    # (25c)
+        cd, sd = _cos(deltas[i]), _sin(deltas[i])
         fvx = fx_i * cd - fy_i * sd
         fvy = fx_i * sd + fy_i * cd
-        mz_est += p.lx_m[i] * fvy - p.ly_m[i] * fvx
+        mz_est += lx[i] * fvy - ly[i] * fvx
 
     # Step 6: lambda update (24) with saturation
-    lam = state.lambda_ + p.step_s * math.tanh(p.eps * (mz_des - mz_est))
+    lam = state.lambda_ + p.step_s * _tanh(p.eps * (mz_des - mz_est))
     lam = max(-p.lambda_max, min(p.lambda_max, lam))
     state.lambda_ = lam
 
     # Step 7: modified directions including the yaw moment (28)
     ptx, pty = [0.0] * 4, [0.0] * 4
     for i in WHEELS:
-        theta_i = math.atan2(sin_v + lam * p.lx_m[i], cos_v - lam * p.ly_m[i])
-        ptx[i] = math.cos(theta_i - deltas[i])
-        pty[i] = math.sin(theta_i - deltas[i])
+        theta_i = _atan2(sin_v + lam * lx[i], cos_v - lam * ly[i])
+        ptx[i] = _cos(theta_i - deltas[i])
+        pty[i] = _sin(theta_i - deltas[i])
 
     # Steps 8-9: desired front slip angles (31), (33); steering rate (35)-(37)
     alpha_star_front = [0.0, 0.0]
@@ -210,16 +214,16 @@ def follower_step(params: FollowerParams, state: FollowerState, meas: Measuremen
         else:
             phx, phy = px[i], py[i]
         fz_i = meas.fz[i]
-        fy_star = fz_i * p.muy[i] * math.sin(math.atan2(p.muy[i] * phy, p.mux[i] * phx))
-        alpha_star_front[i] = inverse_tyre(fy_star, fz_i, p.muy[i], p.b_star_front,
+        fy_star = fz_i * muy[i] * _sin(_atan2(muy[i] * phy, mux[i] * phx))
+        alpha_star_front[i] = inverse_tyre(fy_star, fz_i, muy[i], p.b_star_front,
                                            p.c_star_front)
         state.alpha_des_front[i] += (alpha_star_front[i] - state.alpha_des_front[i]) * (
-            1.0 - math.exp(-dt_s / p.tau_front_s))
-        wheel_vx = vx - p.ly_m[i] * meas.r
+            1.0 - _exp(-dt_s / p.tau_front_s))
+        wheel_vx = vx - ly[i] * meas.r
         wheel_vx = wheel_vx if abs(wheel_vx) > p.min_speed_mps else p.min_speed_mps
         rates[i] = (p.k_steer * (state.alpha_des_front[i] - meas.alpha[i])
                     + meas.vy_dot / wheel_vx
-                    - meas.vx_dot * (meas.vy + p.lx_m[i] * meas.r) / wheel_vx**2)     # (36)
+                    - meas.vx_dot * (meas.vy + lx[i] * meas.r) / wheel_vx**2)     # (36)
     steer_rate = select_steer_rate(rates[0], rates[1], meas.alpha[0], meas.alpha[1])  # (37)
 
     # Step 10: brake torques (38), only braking, scaled by gamma_T
@@ -228,9 +232,9 @@ def follower_step(params: FollowerParams, state: FollowerState, meas: Measuremen
         fz_i = meas.fz[i]
         if fz_i <= 1.0:
             continue
-        fx_star = p.mux[i] * fz_i * math.cos(math.atan2((fy0[i] / fz_i) * pty[i],
-                                                        p.mux[i] * ptx[i]))          # (38a)
-        torques[i] = p.gamma_t * p.wheel_radius_m * brake_force(fx_star, fz_i, p.mux[i],
+        fx_star = mux[i] * fz_i * _cos(_atan2((fy0[i] / fz_i) * pty[i],
+                                                        mux[i] * ptx[i]))          # (38a)
+        torques[i] = p.gamma_t * p.wheel_radius_m * brake_force(fx_star, fz_i, mux[i],
                                                                 meas.alpha[i])      # (38d)
     state.brake_torque_nm = torques
 
