@@ -14,7 +14,9 @@ lets the plant's own command timeout engage its documented fallback.
 
 from __future__ import annotations
 
+import gc
 import logging
+import sys
 import math
 import os
 import time
@@ -160,6 +162,12 @@ class EcuNode:
         if not synchronous:
             from bus_tools.realtime import raise_priority
             log.info("ECU loop scheduling: %s", raise_priority())
+            # no cyclic garbage collection pauses in the 1 kHz loop (re-enabled at the end)
+            gc.collect()
+            gc.disable()
+            # when the planner thread holds the GIL in its Python parts, the loop waits at most
+            # this long for it (the default 5 ms would make a command late)
+            sys.setswitchinterval(0.0002)
         settings = replace(self.settings.controller, synchronous=synchronous)
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
@@ -291,6 +299,7 @@ class EcuNode:
                         self.result.end_reason = f"plant {run_state}"
                         return self.result
         finally:
+            gc.enable()
             if self.controller is not None:
                 self.controller.close()
                 self.result.records = list(self.controller.records)

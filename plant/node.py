@@ -22,6 +22,7 @@ with the road and the obstacle, and waits for the ECU's ECU_STATUS ready.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -357,7 +358,14 @@ class PlantNode:
             run_start = time.perf_counter()
             if self.settings.mode == "realtime":
                 self._try_realtime_priority()
-                self._realtime_loop()
+                # no cyclic garbage collection inside the 1 ms loop: a full collection pauses
+                # for milliseconds; the run's few thousand objects are collected afterwards
+                gc.collect()
+                gc.disable()
+                try:
+                    self._realtime_loop()
+                finally:
+                    gc.enable()
             else:
                 while not self.world.finished(self.settings.until_s_m) and \
                         self.world.tick < self.settings.max_ticks:
