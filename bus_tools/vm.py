@@ -99,6 +99,15 @@ poweroff -f
 """
 
 
+CANDUMP_READY = r"""i=0
+while ! grep -qE '^ +vcan0 .* raw *$' /proc/net/can/rcvlist_all 2>/dev/null; do
+    i=$((i + 1)); [ $i -gt 200 ] && { echo "candump did not start"; exit 90; }
+    sleep 0.05
+done"""
+"""Shell lines for a guest command: wait until a ``candump vcan0`` started in the background has
+bound its raw socket, so that it sees every frame sent after this."""
+
+
 class VmError(MooseHilError, RuntimeError):
     """The virtual machine cannot be built or run; the message says why."""
 

@@ -22,11 +22,7 @@ set -u
 export RERUN_ANALYTICS=0 PYTHONDONTWRITEBYTECODE=1 MOOSE_HIL_CACHE=@CACHE@
 candump -L vcan0 > capture.log 2> candump.err &
 dump=$!
-i=0
-while ! grep -qE '^ +vcan0 .* raw *$' /proc/net/can/rcvlist_all 2>/dev/null; do
-    i=$((i + 1)); [ $i -gt 200 ] && { echo "candump did not start"; exit 90; }
-    sleep 0.05
-done
+@CANDUMP_READY@
 @MOOSE@ run --scenario straight --mode lockstep --until-s 2.5 --summary summary.json > run.out 2>&1
 rc=$?
 # a channel that does not exist, and one that is down: clear errors, exit 1
@@ -57,7 +53,8 @@ def test_ecu_and_plant_on_real_vcan0_decode_with_cantools(tmp_path, capsys):
     PlantModel().prepare()
     import os
     cache = os.environ.get("MOOSE_HIL_CACHE", str(Path.home() / ".cache" / "moose-hil"))
-    script = SCRIPT.replace("@MOOSE@", moose).replace("@CACHE@", cache)
+    script = (SCRIPT.replace("@CANDUMP_READY@", vm.CANDUMP_READY).replace("@MOOSE@", moose)
+              .replace("@CACHE@", cache))
     t0 = time.monotonic()
     if on_host:
         import subprocess

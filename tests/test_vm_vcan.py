@@ -49,11 +49,7 @@ set -u
 candump -L vcan0 > out.log 2> candump.err &
 dump=$!
 # wait until candump's raw socket is bound on vcan0
-i=0
-while ! grep -qE '^ +vcan0 .* raw *$' /proc/net/can/rcvlist_all 2>/dev/null; do
-    i=$((i + 1)); [ $i -gt 200 ] && { echo "candump did not start"; exit 90; }
-    sleep 0.05
-done
+@CANDUMP_READY@
 cansend vcan0 123##1112233 || exit 91
 @PYTHON@ probe.py || exit 92
 sleep 0.3
@@ -80,7 +76,7 @@ def test_vcan0_candump_cansend_python_can_fd(tmp_path, record_property, capsys):
             pytest.skip(f"{tool} missing (Debian: apt-get install can-utils)")
     (tmp_path / "probe.py").write_text(
         PROBE.format(repo=str(REPO), frames=PY_FRAMES, in_vm=not on_host))
-    script = SCRIPT.replace("@PYTHON@", sys.executable)
+    script = SCRIPT.replace("@CANDUMP_READY@", vm.CANDUMP_READY).replace("@PYTHON@", sys.executable)
 
     t0 = time.monotonic()
     if on_host:
