@@ -13,7 +13,8 @@ Schedule (EQUATIONS.md section 2, "Solving and replanning"):
   plan is used at ss whatever its measured time; a solve longer than the budget (the time to
   drive 2 m) is reported as missed. Otherwise (real time) the solve runs on a worker thread
   (CasADi releases the GIL in IPOPT) and a plan not ready at ss is missed: the previous plan
-  stays in use, as in the paper;
+  stays in use, as in the paper, until the late plan is ready (taken if the car has not yet
+  reached the next start, still counted as missed);
 - a plan that fails leaves the previous one in use; past the end of every plan, braking;
 - near standstill (predicted start speed below ``handover_speed_mps``) the problem cannot be
   solved meaningfully: hand over to straight-line braking for good.
@@ -215,17 +216,24 @@ class Controller:
         pending = self._pending
         if pending is None or s < pending.start_s_m:
             return
-        self._pending = None
         plan = pending.plan
+        late = False
         if plan is None and pending.future is not None:
             if not pending.future.done():
-                # late: keep the previous plan; the late plan still warm-starts the next one
+                # not ready at its start: the previous plan stays in use (the paper). The late
+                # plan is still taken once it is ready, as long as the car has not reached the
+                # next start; it counts as missed either way.
+                if s < pending.start_s_m + self.settings.planner.replan_distance_m:
+                    return
+                self._pending = None
                 pending.future.add_done_callback(self._late_done)
                 self._record(pending, None, missed=True, used=False)
                 return
             plan = pending.future.result()
+            late = s > pending.start_s_m + 0.05  # it became ready after the car passed ss
+        self._pending = None
         usable = plan_is_usable(plan)
-        missed = plan.solve_s > pending.budget_s
+        missed = late or plan.solve_s > pending.budget_s
         self._last_solved = plan if usable else self._last_solved
         if usable:
             self.active = plan

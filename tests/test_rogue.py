@@ -78,7 +78,8 @@ def test_replayed_and_forged_commands_are_rejected_and_change_nothing():
     # a forgery that races the authentic frame of the same freshness is already stale
     assert reasons.get("bad_mac", 0) >= 0.9 * sent["forged"]
     assert reasons.get("stale_freshness", 0) >= sent["replayed"]
-    assert attacked["bus"]["rejected"] >= sent["replayed"] + sent["forged"]
+    # (a frame or two the rogue sends as the plant stops may arrive after its last receive)
+    assert attacked["bus"]["rejected"] >= sent["replayed"] + sent["forged"] - 2
     # the actuators never saw them: the run is the clean run
     assert attacked["v_at_obstacle_kmh"] == pytest.approx(clean["v_at_obstacle_kmh"], abs=1e-6)
     assert attacked["min_obstacle_clearance_m"] == pytest.approx(
