@@ -152,8 +152,7 @@ def bench_planner(backend: str, repetitions: int) -> dict:
 
 
 def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
-    from bus_tools.closed_loop import measurement_of
-    from ecu.follower import FollowerParams, FollowerState, follower_step
+    from ecu.follower import FollowerParams, FollowerState, Measurement, follower_step
     from plant.model import PlantModel
     from plant.scenario import BUILTIN_SCENARIOS
     from plant.world import World
@@ -165,15 +164,15 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
     # follower: replay the samples with their references
     params = FollowerParams()
     follower_times = []
-    world = World(BUILTIN_SCENARIOS["moving"])
+    cols = {k: v.tolist() for k, v in cols.items()}  # Python floats, as the ECU decodes them
     samples = []
     for i in range(n):
-        world.x[:] = [cols[k][i] for k in ("s", "e", "dpsi", "vx", "vy", "r", "delta",
-                                           "omega_1", "omega_2", "omega_3", "omega_4",
-                                           "alpha_1", "alpha_2", "alpha_3", "alpha_4")]
-        world.y[0:4] = [cols[f"Fz_{j}"][i] for j in range(1, 5)]
-        samples.append((measurement_of(world.sample()), cols["av_ref"][i], cols["a_perp_ref"][i],
-                        cols["sigma_ref"][i]))
+        meas = Measurement(dpsi=cols["dpsi"][i], vx=cols["vx"][i], vy=cols["vy"][i],
+                           r=cols["r"][i], delta=cols["delta"][i], vx_dot=cols["vx_dot"][i],
+                           vy_dot=cols["vy_dot"][i],
+                           alpha=tuple(cols[f"alpha_{j}"][i] for j in range(1, 5)),
+                           fz=tuple(cols[f"Fz_{j}"][i] for j in range(1, 5)))
+        samples.append((meas, cols["av_ref"][i], cols["a_perp_ref"][i], cols["sigma_ref"][i]))
     for rep in range(repetitions + 1):
         state = FollowerState()
         times = []

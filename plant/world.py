@@ -74,6 +74,7 @@ class World:
         self.judge.observe(0.0, self.x[IDX["s"]], self.x[IDX["e"]], self.x[IDX["vx"]],
                            self.x[IDX["vy"]])
         self.end_reason: str | None = None
+        self._sample: VehicleSample | None = None
 
     @property
     def time_s(self) -> float:
@@ -84,13 +85,18 @@ class World:
         return math.hypot(self.x[IDX["vx"]], self.x[IDX["vy"]])
 
     def sample(self) -> VehicleSample:
+        """The vehicle variables at the current tick (built once per tick: the node sends,
+        records and checks the same sample)."""
+        if self._sample is not None and self._sample.tick == self.tick:
+            return self._sample
         x, y = self.x, self.y
-        return VehicleSample(
+        self._sample = VehicleSample(
             tick=self.tick, s=float(x[0]), e=float(x[1]), dpsi=float(x[2]), vx=float(x[3]),
             vy=float(x[4]), r=float(x[5]), delta=float(x[6]),
             vx_dot=float(y[OUT["vx_dot"]]), vy_dot=float(y[OUT["vy_dot"]]),
             omega=tuple(float(v) for v in x[7:11]), alpha=tuple(float(v) for v in x[11:15]),
             fz=tuple(float(v) for v in y[0:4]))
+        return self._sample
 
     def observe_obstacle(self) -> ObstacleObservation | None:
         obstacle = self.scenario.obstacle
@@ -110,6 +116,7 @@ class World:
         s = float(self.x[IDX["s"]])
         self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s)
         self.tick += 1
+        self._sample = None
         if not np.all(np.isfinite(self.x)):
             raise FloatingPointError(f"plant state became non-finite at tick {self.tick}: "
                                      f"{self.x.tolist()}")
