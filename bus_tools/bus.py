@@ -74,9 +74,8 @@ def open_bus(config: dict) -> can.BusABC:
                 "udp_multicast outside a private network namespace would send multicast on this "
                 "machine's network: run inside one (as root, `moose-hil run` makes it), or set "
                 f"{ALLOW_HOST_MULTICAST_ENV}=1 if that network is yours to use")
-    kwargs = {k: v for k, v in config.items()}
     try:
-        bus = can.Bus(**kwargs)
+        bus = can.Bus(**config)
     except can.exceptions.CanInterfaceNotImplementedError as exc:
         raise BusConfigError(f"CAN interface {interface!r} cannot be used here: {exc}") from exc
     except (OSError, can.exceptions.CanError, ValueError) as exc:

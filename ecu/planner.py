@@ -149,13 +149,6 @@ class Plan:
         sigma = float(np.interp(s_m, self.s_nodes, self.sigma))
         return float(self.av[i]), float(self.a_perp[i]), sigma
 
-    def time_nodes(self) -> np.ndarray:
-        """Time to reach each node from the start, by (7) with the planned states."""
-        ds = self.s_nodes[1] - self.s_nodes[0]
-        v = np.sqrt(np.maximum(self.w, 1e-6))
-        dt = ds * (1 - 0 * self.e[:-1]) / (v[:-1] * np.cos(self.sigma[:-1]))
-        return np.concatenate([[0.0], np.cumsum(dt)])
-
 
 def braking_plan(start_s_m: float, speed_mps: float, params: PlannerParams, plan_id: int = 0,
                  status: str = "braking") -> Plan:
