@@ -77,6 +77,7 @@ def _shift(arrays: dict, old_start: float, new_start: float, ds: float, n: int) 
 
 def replay_planner(problems: list[dict], backend: str) -> list[dict]:
     planner = MotionPlanner(settings=SolverSettings(backend=backend))
+    planner.warm_up()
     results, previous, scenario = [], None, None
     for prob in problems:
         if prob["scenario"] != scenario:
@@ -117,6 +118,7 @@ def _dist(values) -> tuple[float, float, float]:
 
 def bench_planner(backend: str, repetitions: int) -> dict:
     problems = collect_problems()
+    jit = MotionPlanner(settings=SolverSettings(backend=backend)).jit
     runs = [replay_planner(problems, backend) for _ in range(repetitions + 1)][1:]
     base_runs = [replay_baseline(problems) for _ in range(max(repetitions, 1) + 1)][1:]
     solve = [r["solve_ms"] for run in runs for r in run]
@@ -134,7 +136,7 @@ def bench_planner(backend: str, repetitions: int) -> dict:
                             for run in runs))
     return {
         "baseline": "casadi Opti (MX) + IPOPT defaults (MUMPS), warm primal start",
-        "backend": backend, "plans": len(problems),
+        "backend": backend, "plans": len(problems), "jit": jit,
         "solve_ms_median": med, "solve_ms_p99": p99, "solve_ms_max": mx,
         "baseline_solve_ms_median": base_med,
         "baseline_solve_ms_max": float(max(base_solve)),
@@ -228,7 +230,10 @@ def _two_process_run(scenario: str, mode: str, backend: str) -> dict:
 def bench_loop(backend: str, repetitions: int) -> dict:
     lockstep = [_two_process_run("straight", "lockstep", backend) for _ in range(repetitions)]
     realtime = [_two_process_run("moving", "realtime", backend) for _ in range(repetitions)]
-    errors = [r["error"] for r in lockstep + realtime if "error" in r]
+    # the other three scenarios once each in real time: does any plan miss its 2 m?
+    others = {name: _two_process_run(name, "realtime", backend)
+              for name in ("straight", "left", "right")}
+    errors = [r["error"] for r in lockstep + realtime + list(others.values()) if "error" in r]
     if errors:
         return {"realtime_factor_lockstep": 0.0, "latency_us_p50": 0.0, "latency_us_p99": 0.0,
                 "late_commands": -1, "ticks": 0, "error": errors[0]}
@@ -243,7 +248,15 @@ def bench_loop(backend: str, repetitions: int) -> dict:
         "tick_jitter_us_p99": float(statistics.median(b.get("tick_jitter_us_p99", 0.0)
                                                       for b in rt_bus)),
         "missed_plans_realtime": int(statistics.median(r["plans"]["missed"] for r in realtime)),
-        "realtime_safe": all(not r["collision"] and not r["off_road"] for r in realtime),
+        "missed_plans_realtime_max": int(max(r["plans"]["missed"] for r in realtime)),
+        "missed_plans_realtime_by_scenario": {
+            "moving": [int(r["plans"]["missed"]) for r in realtime],
+            **{name: [int(r["plans"]["missed"])] for name, r in others.items()}},
+        "plans_realtime_by_scenario": {
+            "moving": [int(r["plans"]["count"]) for r in realtime],
+            **{name: [int(r["plans"]["count"])] for name, r in others.items()}},
+        "realtime_safe": all(not r["collision"] and not r["off_road"]
+                             for r in [*realtime, *others.values()]),
         "interface": realtime[0]["interface"],
         "repetitions": repetitions,
     }
@@ -272,7 +285,7 @@ def format_bench(r: dict) -> str:
         f"machine: {r['machine']}",
         "",
         f"{'budget':38s} {'median':>10s} {'p99':>10s} {'max':>10s} {'target':>14s}",
-        f"{'planner ' + pl['backend'] + ' [ms/plan]':38s} {pl['solve_ms_median']:10.2f} "
+        f"{'planner ' + pl['backend'] + (' (jit)' if pl.get('jit') else '') + ' [ms/plan]':38s} {pl['solve_ms_median']:10.2f} "
         f"{pl['solve_ms_p99']:10.2f} {pl['solve_ms_max']:10.2f} {'<=5 / max<=20':>14s}",
         f"{'baseline Opti+IPOPT [ms/plan]':38s} {pl['baseline_solve_ms_median']:10.2f} "
         f"{'':10s} {pl['baseline_solve_ms_max']:10.2f}",
@@ -297,6 +310,11 @@ def format_bench(r: dict) -> str:
             f"{lo['latency_us_p99']:10.0f}{'':11s} {'p99<=500':>14s}",
             f"{'real time late commands':38s} {lo['late_commands']:10d} of {lo['ticks']} "
             f"({100 * lo['late_commands'] / max(lo['ticks'], 1):.2f} %){'':3s} {'<=0.1 %':>10s}",
-            f"{'real time missed plans (moving)':38s} {lo['missed_plans_realtime']:10d}",
+            f"{'real time missed plans (moving)':38s} {lo['missed_plans_realtime']:10d}"
+            f"{'':21s} {'0':>14s}",
         ]
+        for name, missed in lo.get("missed_plans_realtime_by_scenario", {}).items():
+            plans = lo.get("plans_realtime_by_scenario", {}).get(name, [])
+            lines.append(f"{'  missed plans, ' + name + ' (per run)':38s} "
+                         f"{', '.join(f'{m} of {n}' for m, n in zip(missed, plans)):>10s}")
     return "\n".join(lines)

@@ -50,6 +50,7 @@ from cantools.autosar.end_to_end import compute_profile5_crc  # noqa: F401 - the
 from cantools.database.can import Database
 from cantools.database.can.message import Message as DbcMessage
 from cantools.database.can.signal import Signal as DbcSignal
+from cantools.database.utils import create_encode_decode_formats
 
 from bus_tools.errors import MooseHilError
 from bus_tools.secoc import (
@@ -250,6 +251,7 @@ class _FrameSpec:
             signal.name: (self.limits[signal.name].minimum, self.limits[signal.name].maximum)
             for signal in message.signals
             if not signal.choices and not signal.is_float and not _is_integer_signal(signal)}
+        self.fast: _FastLayout | None = _FastLayout(self) if self.multiplexer is None else None
 
     def _check_e2e_layout(self) -> None:
         crc = self.message.get_signal_by_name(E2E_CRC_SIGNAL)
@@ -290,6 +292,58 @@ class _FrameSpec:
                 if signal.name not in E2E_SIGNALS
                 and (signal.multiplexer_ids is None
                      or (mux_value is not None and mux_value in signal.multiplexer_ids))]
+
+
+class _FastLayout:
+    """One pass per frame over a plain (not multiplexed) message, on cantools' own bit layout.
+
+    ``Message.encode``/``decode`` walk the signals twice in Python (conversion, then our range
+    checks) at 30-60 us per 64-byte frame, twice per node per 1 ms tick. This does the check and
+    the conversion in one loop with the scale and offset of cantools' conversion objects, and
+    packs with the bitstruct formats from cantools' ``create_encode_decode_formats``: the bytes
+    are those of ``Message.encode(..., padding=True)`` and the values those of
+    ``Message.decode`` (tests compare both on every message of the DBC).
+    """
+
+    def __init__(self, spec: _FrameSpec) -> None:
+        message = spec.message
+        self.length = message.length
+        self.formats = create_encode_decode_formats(message.signals, message.length)
+        self.has_big_endian = any(signal.byte_order == "big_endian" for signal in message.signals)
+        self.padding = self.formats.padding_mask & int.from_bytes(
+            [message.unused_bit_pattern] * message.length, "big")
+        self.names = frozenset(signal.name for signal in message.signals
+                               if signal.name not in E2E_SIGNALS)
+        encode, decode = [], []
+        for signal in message.signals:
+            conversion = signal.conversion
+            fast = spec.fast_limits.get(signal.name)
+            # fast: (name, lo, hi, offset, scale, signal); else the full check per value
+            encode.append((signal.name, *(fast if fast else (0.0, -1.0)),
+                           conversion.offset, conversion.scale, signal)
+                          if signal.name not in E2E_SIGNALS else None)
+            if signal.name in E2E_SIGNALS:
+                continue
+            limits = spec.limits[signal.name]
+            linear = not signal.choices and type(conversion).__name__ in (
+                "LinearConversion", "IdentityConversion")
+            decode.append((signal.name, conversion.scale, conversion.offset,
+                           limits.minimum - limits.tolerance, limits.maximum + limits.tolerance,
+                           None if linear else conversion))
+        self.encode_plan = tuple(item for item in encode if item is not None)
+        self.decode_plan = tuple(decode)
+
+    def pack(self, raw: dict[str, int | float]) -> bytes:
+        packed = int.from_bytes(self.formats.little_endian.pack(raw), "little")
+        if self.has_big_endian:
+            packed |= int.from_bytes(self.formats.big_endian.pack(raw), "big")
+        return (packed | self.padding).to_bytes(self.length, "big")
+
+    def unpack(self, data: bytes) -> dict[str, int | float]:
+        raw = self.formats.little_endian.unpack(data[::-1])
+        if self.has_big_endian:
+            raw = {**self.formats.big_endian.unpack(data), **raw}
+        return raw
 
 
 def _frame_specs(db: Database) -> dict[str, _FrameSpec]:
@@ -342,17 +396,21 @@ class Packer:
         if self.sender not in spec.senders:
             raise WrongSenderError(
                 f"{message_name} is sent by {sorted(spec.senders)}, not by {self.sender}")
-        values = self._checked_values(spec, signals)
         counter = self._next_counter[message_name]
-        if spec.has_e2e:
-            values[E2E_CRC_SIGNAL] = 0
-            values[E2E_COUNTER_SIGNAL] = counter
-        try:
-            # every value was range-checked above (naming signal, limit and value): cantools'
-            # own strict check would repeat that at about 40 us per frame
-            payload = spec.message.encode(values, scaling=True, padding=True, strict=False)
-        except Exception as exc:  # cantools EncodeError and friends, after our own checks
-            raise CodecError(f"{message_name}: cannot encode: {exc}") from exc
+        fast = spec.fast
+        if fast is not None and signals.keys() == fast.names:
+            payload = self._fast_payload(spec, fast, signals, counter)
+        else:
+            values = self._checked_values(spec, signals)
+            if spec.has_e2e:
+                values[E2E_CRC_SIGNAL] = 0
+                values[E2E_COUNTER_SIGNAL] = counter
+            try:
+                # every value was range-checked above (naming signal, limit and value): cantools'
+                # own strict check would repeat that at about 40 us per frame
+                payload = spec.message.encode(values, scaling=True, padding=True, strict=False)
+            except Exception as exc:  # cantools EncodeError and friends, after our own checks
+                raise CodecError(f"{message_name}: cannot encode: {exc}") from exc
         freshness: int | None = None
         if spec.secoc_offset is not None and self.secoc.enabled:
             freshness = self._next_freshness[message_name]
@@ -371,6 +429,25 @@ class Packer:
         return can.Message(arbitration_id=spec.frame_id, is_extended_id=spec.is_extended_id,
                            is_fd=spec.is_fd, bitrate_switch=spec.bitrate_switch,
                            data=payload)
+
+    @staticmethod
+    def _fast_payload(spec: _FrameSpec, fast: _FastLayout, signals: Mapping[str, Any],
+                      counter: int) -> bytes:
+        raw: dict[str, int | float] = {}
+        for name, low, high, offset, scale, signal in fast.encode_plan:
+            value = signals[name]
+            if type(value) is float and low <= value <= high:
+                raw[name] = round((value - offset) / scale)  # cantools' numeric_scaled_to_raw
+            else:  # choices, integers, float32, or a value the full check must name
+                checked = _checked_value(spec, signal, value)
+                raw[name] = signal.conversion.numeric_scaled_to_raw(checked)
+        if spec.has_e2e:
+            raw[E2E_CRC_SIGNAL] = 0
+            raw[E2E_COUNTER_SIGNAL] = counter
+        try:
+            return fast.pack(raw)
+        except Exception as exc:  # bitstruct errors, after our own checks
+            raise CodecError(f"{spec.name}: cannot encode: {exc}") from exc
 
     @staticmethod
     def _checked_values(spec: _FrameSpec, signals: Mapping[str, Any]) -> dict[str, Any]:
@@ -559,6 +636,48 @@ class Parser:
                     self._latest_freshness[spec.name] = freshness
                 return self._reject(REJECT_SKIPPED_COUNTER, msg,
                                     f"{spec.name} counter {last_counter} -> {counter}")
+        if spec.fast is not None:
+            signals = self._fast_decode(spec, spec.fast, data, msg)
+            if signals is None:
+                return None
+        else:
+            signals = self._slow_decode(spec, data, msg)
+            if signals is None:
+                return None
+        if counter is not None:
+            self._last_counter[spec.name] = counter
+        if freshness is not None:
+            self._latest_freshness[spec.name] = freshness
+        decoded = Decoded(name=spec.name, signals=signals, timestamp_ns=now_ns, counter=counter)
+        self._last_valid[spec.name] = decoded
+        self._accepted[spec.name] += 1
+        return decoded
+
+    def _fast_decode(self, spec: _FrameSpec, fast: _FastLayout, data: bytes,
+                     msg: can.Message) -> dict[str, Any] | None:
+        try:
+            raw = fast.unpack(data)
+        except Exception as exc:  # bitstruct errors
+            return self._reject(REJECT_DECODE_ERROR, msg, f"{spec.name}: {exc}")
+        signals: dict[str, Any] = {}
+        for name, scale, offset, low, high, conversion in fast.decode_plan:
+            if conversion is None:
+                value = raw[name] * scale + offset  # cantools' raw_to_scaled
+            else:
+                value = conversion.raw_to_scaled(raw[name], True)
+                if not isinstance(value, (int, float)) or isinstance(value, bool):
+                    signals[name] = str(value)  # a choice name
+                    continue
+            if not low <= value <= high:
+                return self._reject(REJECT_OUT_OF_RANGE, msg,
+                                    f"{spec.name}.{name} = {value!r} outside "
+                                    f"[{spec.limits[name].minimum:g}, "
+                                    f"{spec.limits[name].maximum:g}]")
+            signals[name] = value
+        return signals
+
+    def _slow_decode(self, spec: _FrameSpec, data: bytes, msg: can.Message
+                     ) -> dict[str, Any] | None:
         try:
             raw_signals = spec.message.decode(data, decode_choices=True, scaling=True)
         except Exception as exc:  # cantools DecodeError, bad multiplexer value, ...
@@ -578,14 +697,7 @@ class Parser:
                 signals[signal_name] = value
             else:
                 signals[signal_name] = str(value)  # a choice name
-        if counter is not None:
-            self._last_counter[spec.name] = counter
-        if freshness is not None:
-            self._latest_freshness[spec.name] = freshness
-        decoded = Decoded(name=spec.name, signals=signals, timestamp_ns=now_ns, counter=counter)
-        self._last_valid[spec.name] = decoded
-        self._accepted[spec.name] += 1
-        return decoded
+        return signals
 
     def count_rejection(self, reason: str) -> None:
         """Count a frame that passed the codec's checks but that the node itself rejects

@@ -55,6 +55,11 @@ class ControllerSettings:
     """NLP back end."""
     synchronous: bool = True
     """Solve at the trigger in the caller's thread (deterministic); False: worker thread."""
+    overlap_solve: bool = False
+    """Synchronous only: solve on a worker thread while the steps go on, and wait for the plan
+    at its start ss. The same plans become active at the same samples as when solving at the
+    trigger (the problem is fixed at the trigger), but the solve hides behind the 2 m of steps
+    before ss instead of stopping them (lockstep over a bus runs that much faster)."""
     predictive_obstacle: bool = False
     """Move the observed obstacle edge to where it will be when the car gets there (off: the
     paper uses the observed position at planning time)."""
@@ -129,7 +134,8 @@ class Controller:
         self._last_solved: Plan | None = None
         self._handed_over = False
         self._worker_future: concurrent.futures.Future | None = None
-        self._executor = (None if settings.synchronous else
+        threaded = not settings.synchronous or settings.overlap_solve
+        self._executor = (None if not threaded else
                           concurrent.futures.ThreadPoolExecutor(
                               1, thread_name_prefix="planner", initializer=_planner_thread_init,
                               initargs=(settings.planner_thread_nice,)))
@@ -152,17 +158,18 @@ class Controller:
         return self._handed_over
 
     # -- planning ------------------------------------------------------------------------------
-    def _solve(self, start_s: float, start_state: np.ndarray, time_s: float,
-               previous: Plan | None) -> Plan:
-        planner = self.planner
-        nodes = planner.node_positions(start_s)
+    def _problem(self, start_s: float, start_state: np.ndarray, time_s: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """kappa, emin, emax at the nodes, from what is known now (in the caller's thread: a
+        worker must not see road or obstacle updates that arrive while it solves)."""
+        nodes = self.planner.node_positions(start_s)
         node_times = None
         if self.settings.predictive_obstacle:
             speed = math.sqrt(max(start_state[2], 1.0))
-            node_times = time_s + (nodes - nodes[0]) / speed + self.settings.planner.replan_distance_m / speed
-        kappa, emin, emax = drivable_bounds(self.road, self.obstacle, nodes, time_s, node_times,
-                                            self.settings.predictive_obstacle)
-        return planner.solve(start_s, start_state, kappa, emin, emax, previous=previous)
+            node_times = (time_s + (nodes - nodes[0]) / speed
+                          + self.settings.planner.replan_distance_m / speed)
+        return drivable_bounds(self.road, self.obstacle, nodes, time_s, node_times,
+                               self.settings.predictive_obstacle)
 
     def _trigger(self, s: float, state_now: np.ndarray, time_s: float, speed: float) -> None:
         p = self.settings.planner
@@ -191,11 +198,13 @@ class Controller:
         budget = p.replan_distance_m / max(speed, 0.1)
         pending = _Pending(start_s, s, time_s, budget)
         previous = self._last_solved
+        kappa, emin, emax = self._problem(start_s, start_state, time_s)
         if self._executor is None:
-            pending.plan = self._solve(start_s, start_state, time_s, previous)
+            pending.plan = self.planner.solve(start_s, start_state, kappa, emin, emax,
+                                              previous=previous)
         else:
-            pending.future = self._executor.submit(self._solve, start_s, start_state, time_s,
-                                                   previous)
+            pending.future = self._executor.submit(self.planner.solve, start_s, start_state,
+                                                   kappa, emin, emax, previous=previous)
             self._worker_future = pending.future
         self._pending = pending
         self._next_trigger_s = start_s
@@ -218,7 +227,9 @@ class Controller:
             return
         plan = pending.plan
         late = False
-        if plan is None and pending.future is not None:
+        if plan is None and pending.future is not None and self.settings.synchronous:
+            plan = pending.future.result()  # overlap_solve: wait, as if solved at the trigger
+        elif plan is None and pending.future is not None:
             if not pending.future.done():
                 # not ready at its start: the previous plan stays in use (the paper). The late
                 # plan is still taken once it is ready, as long as the car has not reached the

@@ -69,6 +69,10 @@ class EcuSettings:
     """ECU_STATUS every this many state frames while running."""
     stop_at_s_m: float | None = None
     """Fault injection: the ECU stops dead when a state frame reports s beyond this."""
+    lockstep_overlap_solve: bool = True
+    """Lockstep: solve each plan on a worker thread while the ticks before its start go on,
+    and wait for it at its start (the same plans at the same ticks; see
+    ``ControllerSettings.overlap_solve``). False: the ticks stop while the plan is solved."""
 
 
 @dataclass
@@ -168,7 +172,8 @@ class EcuNode:
             # when the planner thread holds the GIL in its Python parts, the loop waits at most
             # this long for it (the default 5 ms would make a command late)
             sys.setswitchinterval(0.0002)
-        settings = replace(self.settings.controller, synchronous=synchronous)
+        settings = replace(self.settings.controller, synchronous=synchronous,
+                           overlap_solve=synchronous and self.settings.lockstep_overlap_solve)
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
         if self._road is not None:

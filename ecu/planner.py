@@ -17,8 +17,13 @@ to decide anything here (the node loop decides what a late plan means).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
+import shutil
+import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -88,6 +93,42 @@ class SolverSettings:
     warm_start: bool = True
     """Start from the previous plan's primal solution (and its multipliers where the back end
     uses them) instead of the initialisation (13)."""
+    jit: bool | None = None
+    """Compile the NLP's functions (objective, constraints, their derivatives) to C with -O3.
+    None: for fatrop, when ccache and a C compiler are found (the first build compiles for
+    about 30 s, later builds take the objects from ccache in under a second; without ccache
+    every ECU start would compile). IPOPT spends about 10 % of its time in these functions,
+    fatrop about 40 %."""
+
+
+NO_COMPILE_ENV = "MOOSE_HIL_NO_COMPILE"
+JIT_FLAGS = ("-O3",)
+# casadi writes the generated C file into the current directory: builds take turns in a
+# private temporary directory
+_JIT_LOCK = threading.Lock()
+
+
+def jit_compiler(require_ccache: bool = True) -> str | None:
+    """The shell command casadi's JIT compiles with: ``ccache gcc`` (or $CC), None if missing
+    or $MOOSE_HIL_NO_COMPILE is set."""
+    if os.environ.get(NO_COMPILE_ENV):
+        return None
+    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    ccache = shutil.which("ccache")
+    if compiler is None or (require_ccache and ccache is None):
+        return None
+    return f"{ccache} {compiler}" if ccache else compiler
+
+
+@contextlib.contextmanager
+def _jit_directory():
+    with _JIT_LOCK, tempfile.TemporaryDirectory(prefix="moose-hil-jit-") as directory:
+        previous = os.getcwd()
+        os.chdir(directory)
+        try:
+            yield directory
+        finally:
+            os.chdir(previous)
 
 
 def particle_rhs(params: PlannerParams, x, u, kappa):
@@ -262,13 +303,40 @@ class MotionPlanner:
         self._g_per_stage = nxs + 5
         self.objective_function = ca.Function("objective", [z, params_vec], [objective])
         plugin = "fatrop" if self._mu_per_stage else "ipopt"
-        self.solver = ca.nlpsol("motion_planner", plugin, nlp, self._solver_options(equality))
+        options = self._solver_options(equality)
+        compiler = self._jit_compiler()
+        self.jit = compiler is not None
+        if compiler is None:
+            self.solver = ca.nlpsol("motion_planner", plugin, nlp, options)
+        else:
+            with _jit_directory() as directory:
+                # the directory goes with its files right after loading (cleanup off: casadi
+                # would try again at exit); the loaded library stays mapped
+                options.update({"jit": True, "compiler": "shell", "jit_name": "moose_planner",
+                                "jit_temp_suffix": False, "jit_cleanup": False,
+                                "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS),
+                                                "directory": directory + os.sep,
+                                                "cleanup": False, "verbose": False}})
+                started = time.perf_counter()
+                self.solver = ca.nlpsol("motion_planner", plugin, nlp, options)
+                log.info("planner (%s) compiled with %s in %.1f s", plugin, compiler,
+                         time.perf_counter() - started)
         # indices into z
         stride = nxs + N_U
         self._ix_all = np.array([[i * stride + j for j in range(nxs)] for i in range(n + 1)])
         self._ix = self._ix_all[:, :N_X]
         self._iu = np.array([[i * stride + nxs + j for j in range(N_U)] for i in range(n)])
         self._imu = self._ix_all[:, N_X] if self._mu_per_stage else np.array([self._nz - 1])
+
+    def _jit_compiler(self) -> str | None:
+        jit = self.settings.jit
+        if jit is False or (jit is None and self.settings.backend != "fatrop"):
+            return None
+        compiler = jit_compiler(require_ccache=jit is None)
+        if compiler is None and jit:
+            raise ValueError("planner jit requested but no C compiler found (gcc, $CC or cc), "
+                             f"or ${NO_COMPILE_ENV} is set")
+        return compiler
 
     def _solver_options(self, equality: list[bool]) -> dict:
         st = self.settings
@@ -361,7 +429,7 @@ class MotionPlanner:
             x0 = self._shifted(previous, start_s_m, previous.primal)
             x0[self._ix[0]] = start_state
             args["x0"] = np.clip(x0, lbx, ubx)
-            if previous.lam_x is not None and not self._mu_per_stage:
+            if previous.lam_x is not None and getattr(self, '_pass_multipliers', not self._mu_per_stage):
                 args["lam_x0"] = self._shifted(previous, start_s_m, previous.lam_x)
                 args["lam_g0"] = self._shifted_g(previous, start_s_m)
         else:

@@ -115,6 +115,7 @@ SCENARIO_DESCRIPTIONS = {
     "moving": "left curve, moose walking off the road at 1 m/s (paper 7.3)",
 }
 
+MAX_DISTANCE_M = 335.0
 _TOP_KEYS = {"name", "initial_speed_kmh", "road_half_width_m", "end_s_m", "curvature", "obstacle",
              "stop_speed_mps"}
 _CURVATURE_KEYS = {"from_s_m", "kappa_per_m"}
@@ -145,8 +146,9 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
                     low=0.0, high=250.0, low_open=True)
     half_width = _number(errors, f"{source}: road_half_width_m", data.get("road_half_width_m", 2.5),
                          low=0.0, high=20.0, low_open=True)
-    end_s = _number(errors, f"{source}: end_s_m", data.get("end_s_m", 50.0), low=0.0, high=1000.0,
-                    low_open=True)
+    # 335 m: the longest distance the bus carries (the DBC's range of s, end_s and from_s)
+    end_s = _number(errors, f"{source}: end_s_m", data.get("end_s_m", 50.0), low=0.0,
+                    high=MAX_DISTANCE_M, low_open=True)
     stop_speed = _number(errors, f"{source}: stop_speed_mps", data.get("stop_speed_mps", 1.0),
                          low=0.0, high=20.0, low_open=True)
 
@@ -165,7 +167,7 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
         for key in sorted(_CURVATURE_KEYS - set(seg)):
             errors.append(f"{where}.{key}: missing")
         start = _number(errors, f"{where}.from_s_m", seg.get("from_s_m", 0.0), low=-1000.0,
-                        high=1000.0)
+                        high=MAX_DISTANCE_M)
         kappa = _number(errors, f"{where}.kappa_per_m", seg.get("kappa_per_m", 0.0), low=-0.2,
                         high=0.2)
         if start is not None and kappa is not None:
@@ -190,9 +192,9 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
             for key in sorted({"from_s_m", "to_s_m", "edge_m"} - set(raw_obstacle)):
                 errors.append(f"{where}.{key}: missing")
             lo = _number(errors, f"{where}.from_s_m", raw_obstacle.get("from_s_m", 20.0), low=0.0,
-                         high=1000.0)
+                         high=MAX_DISTANCE_M)
             hi = _number(errors, f"{where}.to_s_m", raw_obstacle.get("to_s_m", 22.0), low=0.0,
-                         high=1000.0)
+                         high=MAX_DISTANCE_M)
             edge = _number(errors, f"{where}.edge_m", raw_obstacle.get("edge_m", 0.0), low=-20.0,
                            high=20.0)
             obs_speed = _number(errors, f"{where}.speed_mps", raw_obstacle.get("speed_mps", 0.0),

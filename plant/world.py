@@ -57,6 +57,9 @@ class ObstacleObservation:
     speed_mps: float
 
 
+_VX_DOT, _VY_DOT = OUT["vx_dot"], OUT["vy_dot"]
+
+
 class World:
     """The vehicle in its scenario. ``advance(command)`` integrates one tick."""
 
@@ -89,13 +92,11 @@ class World:
         records and checks the same sample)."""
         if self._sample is not None and self._sample.tick == self.tick:
             return self._sample
-        x, y = self.x, self.y
+        x, y = self.x.tolist(), self.y.tolist()  # Python floats in one call each
         self._sample = VehicleSample(
-            tick=self.tick, s=float(x[0]), e=float(x[1]), dpsi=float(x[2]), vx=float(x[3]),
-            vy=float(x[4]), r=float(x[5]), delta=float(x[6]),
-            vx_dot=float(y[OUT["vx_dot"]]), vy_dot=float(y[OUT["vy_dot"]]),
-            omega=tuple(float(v) for v in x[7:11]), alpha=tuple(float(v) for v in x[11:15]),
-            fz=tuple(float(v) for v in y[0:4]))
+            tick=self.tick, s=x[0], e=x[1], dpsi=x[2], vx=x[3], vy=x[4], r=x[5], delta=x[6],
+            vx_dot=y[_VX_DOT], vy_dot=y[_VY_DOT], omega=tuple(x[7:11]), alpha=tuple(x[11:15]),
+            fz=tuple(y[0:4]))
         return self._sample
 
     def observe_obstacle(self) -> ObstacleObservation | None:
@@ -117,7 +118,7 @@ class World:
         self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s)
         self.tick += 1
         self._sample = None
-        if not np.all(np.isfinite(self.x)):
+        if not math.isfinite(sum(self.x.tolist())):  # NaN and inf propagate through the sum
             raise FloatingPointError(f"plant state became non-finite at tick {self.tick}: "
                                      f"{self.x.tolist()}")
         self.judge.observe(self.time_s, self.x[IDX["s"]], self.x[IDX["e"]], self.x[IDX["vx"]],

@@ -84,3 +84,22 @@ def test_predictive_obstacle_option_exploits_the_walking_moose_and_stays_safe(ru
     assert predictive["v_at_obstacle_kmh"] < observed["v_at_obstacle_kmh"] - 1.0
     assert predictive["min_obstacle_clearance_m"] >= 0.0 and not predictive["collision"]
     assert not predictive["off_road"]
+
+
+def test_overlapped_solve_gives_the_same_run_as_solving_at_the_trigger(runs):
+    """overlap_solve (lockstep over a bus) solves on a worker thread and waits at ss: every
+    plan is the same problem, active from the same tick, so the run is the same to the bit."""
+    from ecu.controller import Controller, ControllerSettings
+    controller = Controller(ControllerSettings(overlap_solve=True))
+    try:
+        overlapped = run_closed_loop(BUILTIN_SCENARIOS["moving"], controller=controller)
+    finally:
+        controller.close()
+    reference = runs["moving"]
+    assert controller._executor is not None  # really threaded
+    ours, theirs = overlapped.trace.columns(), reference.trace.columns()
+    assert len(ours["tick"]) == len(theirs["tick"])
+    for column in ("s", "e", "vx", "vy", "steer_rate", "T_1", "T_4", "plan_id"):
+        np.testing.assert_array_equal(ours[column], theirs[column], err_msg=column)
+    assert [(r.plan_id, r.start_s_m, r.objective) for r in overlapped.controller.records] == \
+        [(r.plan_id, r.start_s_m, r.objective) for r in reference.controller.records]

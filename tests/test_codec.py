@@ -293,6 +293,54 @@ def test_round_trip_random_in_range(name, data):
     assert_round_trip(name, values, decoded)
 
 
+@pytest.mark.parametrize("name", MESSAGE_NAMES)
+@HYPOTHESIS
+@given(data=st.data())
+def test_fast_path_bytes_and_values_equal_cantools(name, data):
+    """The one-pass codec of plain messages writes the bytes of cantools' Message.encode and
+    reads the values of Message.decode (the E2E and SecOC bytes aside, which cantools does not
+    fill)."""
+    mux = data.draw(st.sampled_from(mux_values(name)), "mux")
+    values = {}
+    for signal in application_signals(name, mux):
+        if signal.is_multiplexer:
+            values[signal.name] = mux
+        elif signal.choices and data.draw(st.booleans(), f"{signal.name} by name"):
+            values[signal.name] = str(data.draw(st.sampled_from(list(signal.choices.values()))))
+        else:
+            values[signal.name] = draw_value(data, signal)
+    packer = Packer(DB, sender_of(name), secoc=False)
+    frame = packer.pack(name, values)
+    message = DB.get_message_by_name(name)
+    reference = message.encode({**values, E2E_CRC_SIGNAL: 0, E2E_COUNTER_SIGNAL: 0},
+                               scaling=True, padding=True, strict=False)
+    assert bytes(frame.data)[2:] == reference[2:]
+    decoded = Parser(DB, receiver_of(name), secoc=False).parse(frame, now_ns=0)
+    want = {k: (str(v) if not isinstance(v, (int, float)) else v)
+            for k, v in message.decode(bytes(frame.data), decode_choices=True).items()
+            if k not in (E2E_CRC_SIGNAL, E2E_COUNTER_SIGNAL)}
+    assert decoded is not None and decoded.signals == want
+    assert list(decoded.signals) == list(want)  # the same order as cantools
+
+
+def test_the_plain_messages_take_the_fast_path():
+    from bus_tools import codec
+    specs = codec._frame_specs(DB)
+    plain = sorted(name for name, spec in specs.items() if spec.fast is not None)
+    assert {"ECU_COMMAND", "PLANT_STATE"} <= set(plain)
+    assert specs["ENV_ROAD"].fast is None  # multiplexed: cantools' own encode and decode
+
+
+def test_fast_path_still_names_a_bad_value():
+    values = typical_signals("PLANT_STATE")
+    values["vx"] = 1e9
+    with pytest.raises(SignalRangeError, match=r"PLANT_STATE.*vx.*1e\+09|vx"):
+        Packer(DB, "PLANT").pack("PLANT_STATE", values)
+    values["vx"] = float("nan")
+    with pytest.raises(SignalValueError, match="vx"):
+        Packer(DB, "PLANT").pack("PLANT_STATE", values)
+
+
 def test_enums_decode_to_names():
     frame = Packer(DB, "PLANT").pack("PLANT_STATUS", {"run_state": "aborted", "fallback": 1,
                                                       "mode": 1, "tick": 77})

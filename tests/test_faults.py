@@ -149,9 +149,15 @@ def test_plant_that_dies_never_leaves_the_ecu_hanging(tmp_path):
 def test_a_bus_that_disappears_mid_run_is_an_error_with_a_marked_summary(tmp_path):
     summary = tmp_path / "summary.json"
     script = tmp_path / "gone.sh"
+    # the bus goes once the candump log shows the run well under way (a timed sleep would race
+    # a lockstep run that gets faster)
+    candump = tmp_path / "frames.log"
     script.write_text(
         f"{MOOSE} run --interface udp_multicast --scenario moving --summary {summary} "
-        f"> {tmp_path}/out.log 2>&1 &\npid=$!\nsleep 3.5\nip link set lo down\nwait $pid\n"
+        f"--candump {candump} > {tmp_path}/out.log 2>&1 &\npid=$!\n"
+        f"while [ \"$(stat -c %s {candump} 2>/dev/null || echo 0)\" -lt 100000 ]; do "
+        "kill -0 $pid 2>/dev/null || break; sleep 0.02; done\n"
+        "ip link set lo down\nwait $pid\n"
         "exit $?\n")
     proc = subprocess.run(private_netns_command(["sh", str(script)]), capture_output=True,
                           text=True, timeout=120)

@@ -118,13 +118,18 @@ def test_ctrl_c_stops_both_nodes_and_still_writes_a_marked_summary(tmp_path):
     import os
     import signal
     import time
-    summary = tmp_path / "summary.json"
+    summary, candump = tmp_path / "summary.json", tmp_path / "frames.log"
     proc = subprocess.Popen(
         private_netns_command([MOOSE, "run", "--interface", "udp_multicast", "--scenario",
-                               "moving", "--summary", str(summary)]),
+                               "moving", "--summary", str(summary), "--candump", str(candump)]),
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), start_new_session=True,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(3.0)
+    # Ctrl-C once the frames show the run under way (a fixed sleep races a faster lockstep)
+    deadline = time.monotonic() + 60
+    while (not candump.exists() or candump.stat().st_size < 100_000) and \
+            proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole group
     started = time.monotonic()
     out, _ = proc.communicate(timeout=60)

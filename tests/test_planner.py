@@ -71,3 +71,28 @@ def test_start_state_prediction_with_braking_follows_v2_minus_2as():
     # dw/ds = 2 (av - Kd w): close to 625 - 2 * decel * 2 with a little drag
     assert x[2] == pytest.approx(625.0 - 2 * decel * 2.0 - 2 * P.kd_per_m * 625 * 2.0, rel=1e-3)
     assert x[0] == 0.0 and x[1] == 0.0
+
+
+def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch):
+    """SolverSettings.jit compiles the NLP's functions to C: the same iterates to rounding, and
+    casadi's generated file does not land in the current directory."""
+    from ecu.planner import SolverSettings, jit_compiler
+    if jit_compiler(require_ccache=False) is None:
+        pytest.skip("no C compiler (gcc, $CC or cc) for the planner's jit")
+    monkeypatch.chdir(tmp_path)
+    compiled = MotionPlanner(settings=SolverSettings(backend="fatrop", jit=True))
+    interpreted = MotionPlanner(settings=SolverSettings(backend="fatrop", jit=False))
+    assert compiled.jit and not interpreted.jit
+    assert list(tmp_path.iterdir()) == []
+    previous = {id(compiled): None, id(interpreted): None}
+    for start_s in (2.0, 4.0, 6.0):
+        plans = []
+        for pl in (compiled, interpreted):
+            plan = solve(pl, start_s, np.array([0.0, 0.0, 24.0**2]), obstacle=MOOSE,
+                         previous=previous[id(pl)])
+            previous[id(pl)] = plan
+            plans.append(plan)
+        a, b = plans
+        assert a.success and b.success
+        assert a.objective == pytest.approx(b.objective, rel=1e-9)
+        np.testing.assert_allclose(a.e, b.e, atol=1e-6)

@@ -91,3 +91,12 @@ def test_unknown_name_and_missing_file_and_bad_toml(tmp_path):
     broken.write_text("name = [unclosed")
     with pytest.raises(ScenarioError, match="not valid TOML"):
         load_scenario(broken)
+
+
+def test_distances_beyond_what_the_bus_carries_are_refused(tmp_path):
+    """s, end_s and from_s travel in 25-bit signals of 0..335 m: a longer road is refused when
+    the file is read, not half-way through a run."""
+    path = tmp_path / "long.toml"
+    path.write_text(GOOD.replace("end_s_m = 45.0", "end_s_m = 600.0"))
+    with pytest.raises(ScenarioError, match=r"end_s_m.*335"):
+        load_scenario(path)
