@@ -25,6 +25,7 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +64,16 @@ class ControllerSettings:
     predictive_obstacle: bool = False
     """Move the observed obstacle edge to where it will be when the car gets there (off: the
     paper uses the observed position at planning time)."""
+    planner_worker: str = "thread"
+    """Where a worker solves (real time, or ``overlap_solve``): ``thread`` in this process, or
+    ``process``: a separate process with its own planner. A thread shares the GIL, and the
+    planner's Python and argument conversion around each solve (about 1 ms in pieces of
+    0.2-0.4 ms) then delays the 1 kHz loop; a process costs one start (about 1 s) and the
+    pickling of each problem and plan (tens of microseconds)."""
+    defer_trigger: bool = False
+    """Start a plan (predict its start state, bound the problem, hand it to the worker) only in
+    ``after_output``, which the node calls once the command is on the bus: a trigger then does
+    not delay that tick's command. The same plans either way: the plan starts 2 m later."""
     planner_thread_nice: int = 0
     """Real time: nice value of the planner's worker thread (the loop itself runs SCHED_FIFO or
     at a negative nice where permitted; a positive value here starves the planner whenever
@@ -115,6 +126,37 @@ def _planner_thread_init(nice: int) -> None:
     normal_priority(nice)
 
 
+_WORKER_PLANNER: MotionPlanner | None = None
+
+
+def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettings) -> None:
+    """A planner process: normal scheduling, its own planner, built and warmed up once. It
+    dies with the ECU (which may be killed, or stop dead by fault injection) and leaves Ctrl-C
+    to the ECU, which shuts it down."""
+    global _WORKER_PLANNER
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import ctypes
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the pool's own EOF handling remains
+        log.debug("no PR_SET_PDEATHSIG for the planner process", exc_info=True)
+    if os.getppid() == 1:  # the ECU died before prctl took effect
+        os._exit(1)
+    _planner_thread_init(nice)
+    _WORKER_PLANNER = MotionPlanner(params, solver)
+    _WORKER_PLANNER.warm_up()
+
+
+def _solve_in_process(start_s, start_state, kappa, emin, emax, previous):
+    return _WORKER_PLANNER.solve(start_s, start_state, kappa, emin, emax, previous=previous)
+
+
+def _ready_in_process() -> bool:
+    return _WORKER_PLANNER is not None
+
+
 class Controller:
     """Planner schedule plus follower. ``step`` is called on every state sample."""
 
@@ -134,11 +176,31 @@ class Controller:
         self._last_solved: Plan | None = None
         self._handed_over = False
         self._worker_future: concurrent.futures.Future | None = None
+        self._deferred_trigger: tuple | None = None
         threaded = not settings.synchronous or settings.overlap_solve
-        self._executor = (None if not threaded else
-                          concurrent.futures.ThreadPoolExecutor(
-                              1, thread_name_prefix="planner", initializer=_planner_thread_init,
-                              initargs=(settings.planner_thread_nice,)))
+        self._executor: concurrent.futures.Executor | None = None
+        self._solve_fn = self.planner.solve
+        if threaded and settings.planner_worker == "process":
+            import multiprocessing
+            # spawn, not fork: the node may run threads (the recorder's) that fork would copy
+            # in whatever state they are
+            self._executor = concurrent.futures.ProcessPoolExecutor(
+                1, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_planner_process_init,
+                initargs=(settings.planner_thread_nice, self.planner.params,
+                          self.planner.settings))
+            self._solve_fn = _solve_in_process
+            # start it and wait for its planner now, not at the first trigger
+            if not self._executor.submit(_ready_in_process).result(timeout=300):
+                raise RuntimeError("the planner process did not build its planner")
+        elif threaded:
+            if settings.planner_worker != "thread":
+                raise ValueError(f"planner_worker {settings.planner_worker!r}: expected "
+                                 "'thread' or 'process'")
+            self._executor = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix="planner", initializer=_planner_thread_init,
+                initargs=(settings.planner_thread_nice,))
+            self._executor.submit(lambda: None).result()  # the thread exists before the clock
         self.last_output: FollowerOutput | None = None
         self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
@@ -203,8 +265,8 @@ class Controller:
             pending.plan = self.planner.solve(start_s, start_state, kappa, emin, emax,
                                               previous=previous)
         else:
-            pending.future = self._executor.submit(self.planner.solve, start_s, start_state,
-                                                   kappa, emin, emax, previous=previous)
+            pending.future = self._executor.submit(self._solve_fn, start_s, start_state,
+                                                   kappa, emin, emax, previous)
             self._worker_future = pending.future
         self._pending = pending
         self._next_trigger_s = start_s
@@ -277,7 +339,11 @@ class Controller:
             if self._pending is None and s >= self._next_trigger_s and not self._handed_over \
                     and not worker_busy:
                 sigma = meas.dpsi + math.atan2(meas.vy, max(meas.vx, 0.1))
-                self._trigger(s, np.array([e, sigma, speed**2]), time_s, speed)
+                trigger = (s, np.array([e, sigma, speed**2]), time_s, speed)
+                if self.settings.defer_trigger:
+                    self._deferred_trigger = trigger
+                else:
+                    self._trigger(*trigger)
         plan = self.active
         if plan is None or s > plan.end_s_m:
             plan = braking_plan(s, speed, p, status="braking")
@@ -289,3 +355,9 @@ class Controller:
                             sigma_ref, dt_s)
         self.last_output = out
         return out
+
+    def after_output(self) -> None:
+        """With ``defer_trigger``: start the plan that this step's sample triggered."""
+        trigger, self._deferred_trigger = self._deferred_trigger, None
+        if trigger is not None:
+            self._trigger(*trigger)

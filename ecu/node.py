@@ -69,6 +69,9 @@ class EcuSettings:
     """ECU_STATUS every this many state frames while running."""
     stop_at_s_m: float | None = None
     """Fault injection: the ECU stops dead when a state frame reports s beyond this."""
+    realtime_planner_worker: str = "process"
+    """Real time: where the planner solves, ``process`` (its own GIL: the 1 kHz loop never
+    waits for the planner's Python) or ``thread`` (see ``ControllerSettings.planner_worker``)."""
     lockstep_overlap_solve: bool = True
     """Lockstep: solve each plan on a worker thread while the ticks before its start go on,
     and wait for it at its start (the same plans at the same ticks; see
@@ -173,14 +176,19 @@ class EcuNode:
             # this long for it (the default 5 ms would make a command late)
             sys.setswitchinterval(0.0002)
         settings = replace(self.settings.controller, synchronous=synchronous,
-                           overlap_solve=synchronous and self.settings.lockstep_overlap_solve)
+                           overlap_solve=synchronous and self.settings.lockstep_overlap_solve,
+                           defer_trigger=True,
+                           planner_worker=(self.settings.realtime_planner_worker
+                                           if not synchronous else
+                                           self.settings.controller.planner_worker))
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
         if self._road is not None:
             self.controller.set_road(self._road)
         self.controller.set_obstacle(self._obstacle)
         log.info("controller ready, mode %s (planner %s)", mode,
-                 "synchronous" if synchronous else "on a worker thread")
+                 "synchronous" if synchronous and not settings.overlap_solve
+                 else f"on a worker {settings.planner_worker}")
 
     # -- the state frame -----------------------------------------------------------------------
     def _on_state(self, sig: dict) -> None:
@@ -203,6 +211,7 @@ class EcuNode:
         self.nb.send("ECU_COMMAND", {"tick_answered": tick, "steer_rate": steer,
                                      "brake_torque_1": torques[0], "brake_torque_2": torques[1],
                                      "brake_torque_3": torques[2], "brake_torque_4": torques[3]})
+        controller.after_output()  # a plan triggered by this state starts now, after the answer
         self._states_seen += 1
         av, a_perp, sigma = controller.last_reference
         plan_id = controller.active.plan_id if controller.active is not None else -1
@@ -256,7 +265,11 @@ class EcuNode:
                 now = time.monotonic_ns()
                 if not running:
                     if now >= next_announce:
-                        self._send_status("ready")
+                        # ready only once the controller exists: the plant starts its clock on
+                        # "ready", and building the controller then would make the first
+                        # commands late
+                        # (``booting`` until a PLANT_STATUS has told the mode)
+                        self._send_status("booting" if self.controller is None else "ready")
                         next_announce = now + int(st.announce_period_ms * 1e6)
                     if now - start > st.wait_for_plant_s * 1e9:
                         raise NodeError(f"no plant started within {st.wait_for_plant_s:g} s on "
