@@ -87,7 +87,8 @@ def replay_planner(problems: list[dict], backend: str) -> list[dict]:
         usable = plan.success or plan.max_violation <= 1e-6
         previous = plan if usable else previous
         results.append({"solve_ms": plan.solve_s * 1e3, "iterations": plan.iterations,
-                        "objective": plan.objective, "usable": usable})
+                        "objective": plan.objective, "usable": usable,
+                        "attempts": plan.attempts})
     return results
 
 
@@ -149,6 +150,8 @@ def bench_planner(backend: str, repetitions: int) -> dict:
         "objective_rel_diff_median": float(np.median(rel)) if rel else float("nan"),
         "objective_rel_diff_max": float(max(rel)) if rel else float("nan"),
         "plans_compared": len(rel),
+        "unusable": int(sum(1 for r in runs[0] if not r["usable"])),
+        "rescued": int(sum(1 for r in runs[0] if r.get("attempts", 1) > 1)),
         "repetitions": repetitions,
     }
 

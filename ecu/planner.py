@@ -93,6 +93,16 @@ class SolverSettings:
     warm_start: bool = True
     """Start from the previous plan's primal solution (and its multipliers where the back end
     uses them) instead of the initialisation (13)."""
+    rescue: bool = True
+    """fatrop only: when the first attempt has not converged within ``first_max_iter``
+    iterations, solve again from the same start with a larger initial barrier parameter
+    (``rescue_mu_init``). A few plans (the right turn at s = 28 m) stall fatrop's default
+    barrier at its iteration limit, and even plain IPOPT fails there from the initialisation."""
+    first_max_iter: int = 100
+    """fatrop with ``rescue``: the first attempt's iteration limit (converged plans of the four
+    scenarios take 36-80 from a warm start)."""
+    rescue_mu_init: float = 0.1
+    """fatrop with ``rescue``: the second attempt's initial barrier parameter."""
     jit: bool | None = None
     """Compile the NLP's functions (objective, constraints, their derivatives) to C with -O3.
     None: for fatrop, when ccache and a C compiler are found (the first build compiles for
@@ -168,6 +178,8 @@ class Plan:
     """Measured wall time of the solve (reported, never used to decide inside the maths)."""
     max_violation: float = 0.0
     """Largest violation of any constraint or bound at the returned iterate."""
+    attempts: int = 1
+    """Solver runs it took (2: fatrop's rescue attempt; iterations and solve_s count both)."""
     start_state: np.ndarray = field(default_factory=lambda: np.zeros(N_X))
     emin: np.ndarray | None = None
     emax: np.ndarray | None = None
@@ -303,30 +315,45 @@ class MotionPlanner:
         self._g_per_stage = nxs + 5
         self.objective_function = ca.Function("objective", [z, params_vec], [objective])
         plugin = "fatrop" if self._mu_per_stage else "ipopt"
-        options = self._solver_options(equality)
         compiler = self._jit_compiler()
         self.jit = compiler is not None
-        if compiler is None:
-            self.solver = ca.nlpsol("motion_planner", plugin, nlp, options)
-        else:
-            with _jit_directory() as directory:
-                # the directory goes with its files right after loading (cleanup off: casadi
-                # would try again at exit); the loaded library stays mapped
-                options.update({"jit": True, "compiler": "shell", "jit_name": "moose_planner",
-                                "jit_temp_suffix": False, "jit_cleanup": False,
-                                "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS),
-                                                "directory": directory + os.sep,
-                                                "cleanup": False, "verbose": False}})
-                started = time.perf_counter()
-                self.solver = ca.nlpsol("motion_planner", plugin, nlp, options)
-                log.info("planner (%s) compiled with %s in %.1f s", plugin, compiler,
-                         time.perf_counter() - started)
+        options = self._solver_options(equality)
+        self._rescue_attempt = self._mu_per_stage and self.settings.rescue
+        self._first_max_iter = (self.settings.first_max_iter if self._rescue_attempt
+                                else self.settings.max_iter)
+        if self._mu_per_stage:
+            options["fatrop"]["max_iter"] = self._first_max_iter
+        self.solver = self._nlpsol(plugin, nlp, options, compiler)
+        self._rescue_solver = None
+        if self._rescue_attempt:
+            rescue = self._solver_options(equality)
+            rescue["fatrop"]["mu_init"] = self.settings.rescue_mu_init
+            self._rescue_solver = self._nlpsol(plugin, nlp, rescue, compiler)
         # indices into z
         stride = nxs + N_U
         self._ix_all = np.array([[i * stride + j for j in range(nxs)] for i in range(n + 1)])
         self._ix = self._ix_all[:, :N_X]
         self._iu = np.array([[i * stride + nxs + j for j in range(N_U)] for i in range(n)])
         self._imu = self._ix_all[:, N_X] if self._mu_per_stage else np.array([self._nz - 1])
+
+    @staticmethod
+    def _nlpsol(plugin: str, nlp: dict, options: dict, compiler: str | None) -> ca.Function:
+        if compiler is None:
+            return ca.nlpsol("motion_planner", plugin, nlp, options)
+        with _jit_directory() as directory:
+            # the directory goes with its files right after loading (cleanup off: casadi
+            # would try again at exit); the loaded library stays mapped
+            options = {**options, "jit": True, "compiler": "shell",
+                       "jit_name": "moose_planner", "jit_temp_suffix": False,
+                       "jit_cleanup": False,
+                       "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS),
+                                       "directory": directory + os.sep, "cleanup": False,
+                                       "verbose": False}}
+            started = time.perf_counter()
+            solver = ca.nlpsol("motion_planner", plugin, nlp, options)
+            log.info("planner (%s) compiled with %s in %.1f s", plugin, compiler,
+                     time.perf_counter() - started)
+            return solver
 
     def _jit_compiler(self) -> str | None:
         jit = self.settings.jit
@@ -435,10 +462,38 @@ class MotionPlanner:
         else:
             args["x0"] = self.initial_guess(start_state, emin, emax)
 
+        sol, z, status, success, violation, iterations, solve_s = self._attempt(
+            self.solver, args, lbx, ubx, self._first_max_iter)
+        attempts = 1
+        if not success and self._rescue_solver is not None:
+            log.info("plan at s=%.2f: fatrop stopped after %d iterations (%s); rescue with "
+                     "mu_init %g", start_s_m, iterations, status, self.settings.rescue_mu_init)
+            first_iterations, first_s = iterations, solve_s
+            sol, z, status, success, violation, iterations, solve_s = self._attempt(
+                self._rescue_solver, args, lbx, ubx, self.settings.max_iter)
+            iterations += first_iterations
+            solve_s += first_s
+            attempts = 2
+        plan = Plan(
+            plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
+            e=z[self._ix[:, 0]], sigma=z[self._ix[:, 1]], w=z[self._ix[:, 2]],
+            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]], mu=float(z[self._imu[0]]),
+            objective=float(sol["f"]) / self._objective_scale, status=status, success=success,
+            iterations=iterations, solve_s=solve_s, max_violation=violation,
+            attempts=attempts,
+            start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax), primal=z,
+            lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel())
+        self._next_id += 1
+        log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f", plan.plan_id, start_s_m,
+                  status, solve_s * 1e3, plan.iterations, plan.mu)
+        return plan
+
+    def _attempt(self, solver: ca.Function, args: dict, lbx: np.ndarray, ubx: np.ndarray,
+                 max_iter: int):
         t0 = time.perf_counter()
-        sol = self.solver(**args)
+        sol = solver(**args)
         solve_s = time.perf_counter() - t0
-        stats = self.solver.stats()
+        stats = solver.stats()
         z = np.asarray(sol["x"]).ravel()
         status = str(stats.get("return_status", "unknown"))
         g = np.asarray(sol["g"]).ravel()
@@ -447,22 +502,10 @@ class MotionPlanner:
                         float(np.max(np.maximum(lbx - z, 0.0), initial=0.0)),
                         float(np.max(np.maximum(z - ubx, 0.0), initial=0.0)))
         success = bool(stats.get("success", False))
+        iterations = int(stats.get("iter_count", -1))
         if self._mu_per_stage:
             # fatrop's CasADi interface reports success False with an integer status even on
             # converged runs: judge by feasibility and the iteration limit instead
-            iterations = int(stats.get("iter_count", 0))
-            success = violation <= 1e-6 and iterations < self.settings.max_iter
+            success = violation <= 1e-6 and iterations < max_iter
             status = "Solve_Succeeded" if success else f"fatrop_status_{status}"
-        plan = Plan(
-            plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
-            e=z[self._ix[:, 0]], sigma=z[self._ix[:, 1]], w=z[self._ix[:, 2]],
-            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]], mu=float(z[self._imu[0]]),
-            objective=float(sol["f"]) / self._objective_scale, status=status, success=success,
-            iterations=int(stats.get("iter_count", -1)), solve_s=solve_s,
-            max_violation=violation,
-            start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax), primal=z,
-            lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel())
-        self._next_id += 1
-        log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f", plan.plan_id, start_s_m,
-                  status, solve_s * 1e3, plan.iterations, plan.mu)
-        return plan
+        return sol, z, status, success, violation, iterations, solve_s

@@ -96,3 +96,35 @@ def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch)
         assert a.success and b.success
         assert a.objective == pytest.approx(b.objective, rel=1e-9)
         np.testing.assert_allclose(a.e, b.e, atol=1e-6)
+
+
+def test_fatrop_rescue_solves_again_with_a_larger_barrier_when_the_first_attempt_stalls():
+    from ecu.planner import SolverSettings
+    # a first attempt capped at 5 iterations cannot converge: the rescue attempt must
+    quick = MotionPlanner(settings=SolverSettings(backend="fatrop", first_max_iter=5))
+    plan = solve(quick, 2.0, np.array([0.0, 0.0, 24.0**2]), obstacle=MOOSE)
+    assert plan.attempts == 2 and plan.success
+    assert plan.iterations > 5
+    reference = solve(MotionPlanner(settings=SolverSettings(backend="fatrop")), 2.0,
+                      np.array([0.0, 0.0, 24.0**2]), obstacle=MOOSE)
+    assert reference.attempts == 1
+    assert plan.objective == pytest.approx(reference.objective, rel=1e-6)
+    no_rescue = MotionPlanner(settings=SolverSettings(backend="fatrop", first_max_iter=5,
+                                                      rescue=False, max_iter=5))
+    failed = solve(no_rescue, 2.0, np.array([0.0, 0.0, 24.0**2]), obstacle=MOOSE)
+    assert failed.attempts == 1 and not failed.success
+
+
+def test_every_plan_of_the_four_scenarios_converges_with_fatrop():
+    """The right turn stalls fatrop's default barrier once (s = 28 m): the rescue converges."""
+    from bus_tools.closed_loop import run_closed_loop
+    from ecu.controller import Controller, ControllerSettings
+    from ecu.planner import SolverSettings
+    from plant.scenario import BUILTIN_SCENARIOS
+    for name in ("right", "moving"):
+        controller = Controller(ControllerSettings(solver=SolverSettings(backend="fatrop")))
+        result = run_closed_loop(BUILTIN_SCENARIOS[name], controller=controller, keep_trace=False)
+        plans = [r for r in controller.records if r.plan_id >= 0]
+        assert plans and all(r.success for r in plans), (name, [(r.plan_id, r.status)
+                                                               for r in plans if not r.success])
+        assert not result.summary["collision"] and not result.summary["off_road"]
