@@ -150,6 +150,7 @@ def bench_planner(backend: str, repetitions: int) -> dict:
         "objective_rel_diff_median": float(np.median(rel)) if rel else float("nan"),
         "objective_rel_diff_max": float(max(rel)) if rel else float("nan"),
         "plans_compared": len(rel),
+        "plans_over_1e-6": int(sum(1 for r in rel if r > 1e-6)),
         "unusable": int(sum(1 for r in runs[0] if not r["usable"])),
         "rescued": int(sum(1 for r in runs[0] if r.get("attempts", 1) > 1)),
         "repetitions": repetitions,
@@ -296,6 +297,8 @@ def format_bench(r: dict) -> str:
         f"{'':21s} {'>=5x':>14s}",
         f"{'objective rel. diff (median / max)':38s} {pl['objective_rel_diff_median']:10.1e} "
         f"{'':10s} {pl['objective_rel_diff_max']:10.1e} {'<=1e-6':>14s}",
+        f"{'  plans over 1e-6 (of those compared)':38s} {pl.get('plans_over_1e-6', 0):10d} "
+        f"{pl.get('plans_compared', 0):10d}",
         f"{'iterations (ours / baseline, median)':38s} {pl['iterations_median']:10.0f} "
         f"{pl['baseline_iterations_median']:10.0f}",
         f"{'follower step [us]':38s} {fo['step_us_median']:10.1f} {fo['step_us_p99']:10.1f}"
