@@ -467,6 +467,10 @@ def _launch(args, config: dict) -> int:
     if args.summary:
         _write_json(args.summary, summary)
     _print_summary(summary)
+    if summary.get("mode") == "realtime" and args.planner_backend == "ipopt" and \
+            summary.get("plans", {}).get("missed"):
+        print("  (plain IPOPT, as in the paper, misses some of its 2 m budgets in real time; "
+              "--planner-backend fatrop solves within them)")
     from .faults import parse_faults
     stopped = parse_faults(args.faults).stop_node
     if interrupted:
