@@ -70,10 +70,12 @@ class ControllerSettings:
     planner's Python and argument conversion around each solve (about 1 ms in pieces of
     0.2-0.4 ms) then delays the 1 kHz loop; a process costs one start (about 1 s) and the
     pickling of each problem and plan (tens of microseconds)."""
-    defer_trigger: bool = False
+    defer_trigger: bool = True
     """Start a plan (predict its start state, bound the problem, hand it to the worker) only in
-    ``after_output``, which the node calls once the command is on the bus: a trigger then does
-    not delay that tick's command. The same plans either way: the plan starts 2 m later."""
+    ``after_output``, which the caller makes once the command is out (the ECU: on the bus):
+    a trigger then does not delay that tick's command. The same plans either way (a plan
+    starts 2 m later); only the hand-over to braking near standstill, decided at a trigger,
+    takes effect one step later. False: the trigger runs inside ``step``."""
     planner_thread_nice: int = 0
     """Real time: nice value of the planner's worker thread (the loop itself runs SCHED_FIFO or
     at a negative nice where permitted; a positive value here starves the planner whenever

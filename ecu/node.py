@@ -177,7 +177,6 @@ class EcuNode:
             sys.setswitchinterval(0.0002)
         settings = replace(self.settings.controller, synchronous=synchronous,
                            overlap_solve=synchronous and self.settings.lockstep_overlap_solve,
-                           defer_trigger=True,
                            planner_worker=(self.settings.realtime_planner_worker
                                            if not synchronous else
                                            self.settings.controller.planner_worker))

@@ -132,6 +132,13 @@ def jit_compiler(require_ccache: bool = True) -> str | None:
 
 @contextlib.contextmanager
 def _jit_directory():
+    """A private temporary directory as the current one while casadi generates and compiles.
+
+    casadi 3.7 has no option for where its JIT writes the generated C (it uses the current
+    directory), so this changes the *process's* working directory for the build (under 1 s
+    from ccache). The nodes build their planners before they open recordings or logs; a
+    library user who builds a planner while another thread works with relative paths should
+    build it first."""
     with _JIT_LOCK, tempfile.TemporaryDirectory(prefix="moose-hil-jit-") as directory:
         previous = os.getcwd()
         os.chdir(directory)

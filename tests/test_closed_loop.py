@@ -86,11 +86,13 @@ def test_predictive_obstacle_option_exploits_the_walking_moose_and_stays_safe(ru
     assert not predictive["off_road"]
 
 
-def test_overlapped_solve_gives_the_same_run_as_solving_at_the_trigger(runs):
-    """overlap_solve (lockstep over a bus) solves on a worker thread and waits at ss: every
-    plan is the same problem, active from the same tick, so the run is the same to the bit."""
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_overlapped_solve_gives_the_same_run_as_solving_at_the_trigger(runs, worker):
+    """overlap_solve (lockstep over a bus) solves on a worker (a thread, or a process with its
+    own planner) and waits at ss: every plan is the same problem, active from the same tick, so the run is
+    the same to the bit."""
     from ecu.controller import Controller, ControllerSettings
-    controller = Controller(ControllerSettings(overlap_solve=True))
+    controller = Controller(ControllerSettings(overlap_solve=True, planner_worker=worker))
     try:
         overlapped = run_closed_loop(BUILTIN_SCENARIOS["moving"], controller=controller)
     finally:
@@ -103,3 +105,21 @@ def test_overlapped_solve_gives_the_same_run_as_solving_at_the_trigger(runs):
         np.testing.assert_array_equal(ours[column], theirs[column], err_msg=column)
     assert [(r.plan_id, r.start_s_m, r.objective) for r in overlapped.controller.records] == \
         [(r.plan_id, r.start_s_m, r.objective) for r in reference.controller.records]
+
+
+def test_a_deferred_trigger_makes_the_same_plans(runs):
+    """defer_trigger (the default) starts a plan after the step's output: the same problems
+    and plans as a trigger inside the step, the same run until the hand-over near standstill."""
+    from ecu.controller import ControllerSettings
+    inline = run_closed_loop(BUILTIN_SCENARIOS["left"], ControllerSettings(defer_trigger=False))
+    deferred = runs["left"]
+    assert [(r.plan_id, r.start_s_m, r.objective) for r in inline.controller.records] == \
+        [(r.plan_id, r.start_s_m, r.objective) for r in deferred.controller.records]
+    assert inline.summary["v_at_obstacle_kmh"] == deferred.summary["v_at_obstacle_kmh"]
+    a, b = inline.trace.columns(), deferred.trace.columns()
+    # the hand-over: braking (plan id 0, as at detection) after the first solved plan
+    planned = np.cumsum(a["plan_id"] > 0) > 0
+    handed_over = np.flatnonzero(planned & (a["plan_id"] <= 0))
+    upto = int(handed_over[0]) if handed_over.size else len(a["s"])
+    assert upto > 1000
+    np.testing.assert_array_equal(a["s"][:upto], b["s"][:upto])

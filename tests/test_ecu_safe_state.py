@@ -61,3 +61,39 @@ def test_stale_state_stream_stops_the_commands_and_reports_safe_state():
     listener.shutdown()
     plant.nb.close()
     ecu.nb.close()
+
+
+def test_the_ecu_says_booting_until_its_controller_exists_then_ready():
+    """The plant starts its clock on ``ready``: an ECU that built its controller only then would
+    answer the first ticks late. It says ``booting`` until a PLANT_STATUS has told the mode."""
+    from bus_tools.node_bus import NodeBus as _NodeBus
+    config = resolve_bus_config("virtual", "booting")
+    ecu = EcuNode(NodeBus(open_bus(config), "ECU"),
+                  EcuSettings(announce_period_ms=10.0, wait_for_plant_s=10.0))
+    plant_side = _NodeBus(open_bus(config), "PLANT")
+    thread = threading.Thread(target=ecu.run, daemon=True)
+    thread.start()
+
+    def states_until(deadline_s):
+        seen = []
+        end = time.monotonic() + deadline_s
+        while time.monotonic() < end:
+            decoded = plant_side.recv(0.05)
+            if decoded is not None and decoded.name == "ECU_STATUS":
+                seen.append(decoded.signals["state"])
+        return seen
+
+    before = states_until(0.3)
+    assert before and set(before) == {"booting"}, before
+    assert ecu.controller is None
+    plant_side.send("PLANT_STATUS", {"run_state": "waiting_for_ecu", "fallback": 0,
+                                     "mode": "lockstep", "tick": 0})
+    after = states_until(0.5)
+    assert ecu.controller is not None
+    assert "ready" in after and after[-1] == "ready", after
+    plant_side.send("PLANT_STATUS", {"run_state": "finished", "fallback": 0,
+                                     "mode": "lockstep", "tick": 0})
+    thread.join(10)
+    assert not thread.is_alive()
+    assert ecu.result.end_reason == "plant finished"
+    plant_side.close()
