@@ -67,9 +67,11 @@ def _secoc(args):
 
 
 def _add_controller_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--planner-backend", default="ipopt",
-                        choices=("ipopt", "ipopt-tuned", "fatrop"),
-                        help="NLP back end (ipopt: the paper's plain IPOPT)")
+    parser.add_argument("--planner-backend", default="auto",
+                        choices=("auto", "ipopt", "ipopt-tuned", "fatrop"),
+                        help="NLP back end (ipopt: the paper's plain IPOPT; auto, the default: "
+                             "ipopt in lockstep, fatrop in real time, where plain IPOPT misses "
+                             "its 2 m budgets on small machines)")
     parser.add_argument("--predictive-obstacle", action="store_true",
                         help="plan with the obstacle edge where it will be (default: observed)")
 
@@ -216,10 +218,13 @@ def cmd_ecu(args) -> int:
     from .faults import FaultInjector, parse_faults
     faults = parse_faults(args.faults)
     config = _bus_config(args)
-    controller = replace(ControllerSettings(), solver=SolverSettings(backend=args.planner_backend),
+    auto = args.planner_backend == "auto"
+    backend = "ipopt" if auto else args.planner_backend
+    controller = replace(ControllerSettings(), solver=SolverSettings(backend=backend),
                          predictive_obstacle=args.predictive_obstacle)
     settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s,
-                           stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None)
+                           stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None,
+                           realtime_backend="fatrop" if auto else None)
     planner = MotionPlanner(controller.planner, controller.solver)
     injector = FaultInjector(faults, salt=2) if faults.any_frame_faults else None
     node_bus = NodeBus(open_bus(config), "ECU", faults=injector, secoc=_secoc(args))
@@ -239,7 +244,9 @@ def cmd_ecu(args) -> int:
             save_plans(args.plans, result)
         if args.report:
             _write_json(args.report, {"end_reason": result.end_reason,
-                                      "safe_state": result.safe_state, **result.bus})
+                                      "safe_state": result.safe_state,
+                                      "planner_backend": node.planner.settings.backend,
+                                      **result.bus})
         if recorder is not None:
             recorder.finish(node)
             recorder.close()
@@ -442,6 +449,7 @@ def _launch(args, config: dict) -> int:
     if ecu_report.exists():
         ecu = json.loads(ecu_report.read_text())
         summary["ecu"] = {"end_reason": ecu.get("end_reason"), "safe_state": ecu.get("safe_state"),
+                          "planner_backend": ecu.get("planner_backend"),
                           "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
                           "rejected_by_reason": ecu.get("rejected_by_reason")}
         if "faults" in summary and "faults_applied" in ecu:
@@ -467,7 +475,8 @@ def _launch(args, config: dict) -> int:
     if args.summary:
         _write_json(args.summary, summary)
     _print_summary(summary)
-    if summary.get("mode") == "realtime" and args.planner_backend == "ipopt" and \
+    if summary.get("mode") == "realtime" and summary.get("ecu", {}).get(
+            "planner_backend") == "ipopt" and \
             summary.get("plans", {}).get("missed"):
         print("  (plain IPOPT, as in the paper, misses some of its 2 m budgets in real time; "
               "--planner-backend fatrop solves within them)")

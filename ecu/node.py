@@ -69,6 +69,9 @@ class EcuSettings:
     """ECU_STATUS every this many state frames while running."""
     stop_at_s_m: float | None = None
     """Fault injection: the ECU stops dead when a state frame reports s beyond this."""
+    realtime_backend: str | None = None
+    """Real time: the NLP back end to plan with, if not the one the ECU was started with (the
+    CLI's ``--planner-backend auto`` gives fatrop here, plain IPOPT in lockstep)."""
     realtime_planner_worker: str = "process"
     """Real time: where the planner solves, ``process`` (its own GIL: the 1 kHz loop never
     waits for the planner's Python) or ``thread`` (see ``ControllerSettings.planner_worker``)."""
@@ -166,6 +169,13 @@ class EcuNode:
         if self.controller is not None:
             return
         synchronous = mode != "realtime"
+        backend = self.settings.realtime_backend
+        if not synchronous and backend and backend != self.planner.settings.backend:
+            log.info("real time: planning with %s instead of %s", backend,
+                     self.planner.settings.backend)
+            self.planner = MotionPlanner(self.planner.params,
+                                         replace(self.planner.settings, backend=backend))
+            self.planner.warm_up()
         if not synchronous:
             from bus_tools.realtime import raise_priority
             log.info("ECU loop scheduling: %s", raise_priority())

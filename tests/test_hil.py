@@ -78,6 +78,7 @@ class TestUdpMulticastTwoProcesses:
         summary = run_cross_process(tmp_path, name)
         check_agrees(summary, in_process[name])
         assert summary["interface"] == "udp_multicast"
+        assert summary["ecu"]["planner_backend"] == "ipopt"  # auto: the paper's, in lockstep
         assert summary["processes"] == {"plant_exit": 0, "ecu_exit": 0}
         # the contract of DESIGN.md
         for key in ("scenario", "mode", "interface", "channel", "v_at_obstacle_kmh",
@@ -93,6 +94,8 @@ class TestUdpMulticastTwoProcesses:
     def test_moving_realtime_is_safe(self, tmp_path):
         summary = run_cross_process(tmp_path, "moving", "realtime")
         assert summary["mode"] == "realtime"
+        # --planner-backend auto: fatrop in real time (plain IPOPT misses its budgets here)
+        assert summary["ecu"]["planner_backend"] == "fatrop"
         assert not summary["collision"] and not summary["off_road"]
         assert summary["min_obstacle_clearance_m"] >= 0.0
         assert summary["plans"]["count"] >= 10
