@@ -100,7 +100,7 @@ class SolverSettings:
     barrier at its iteration limit, and even plain IPOPT fails there from the initialisation."""
     first_max_iter: int = 100
     """fatrop with ``rescue``: the first attempt's iteration limit (converged plans of the four
-    scenarios take 36-80 from a warm start)."""
+    scenarios take at most about 80 from a warm start)."""
     rescue_mu_init: float = 0.1
     """fatrop with ``rescue``: the second attempt's initial barrier parameter."""
     jit: bool | None = None
@@ -377,8 +377,13 @@ class MotionPlanner:
         if st.backend == "fatrop":
             return {"structure_detection": "auto", "equality": equality, "expand": True,
                     "print_time": False, "error_on_fail": False,
+                    # the dual infeasibility of the scaled problem stalls near 1e-7 (the c_mu
+                    # curvature) once the objective has converged: accept after 3 iterations at
+                    # 1e-6 instead of fatrop's default 15 (the same objectives, 50 -> 40
+                    # iterations median over the bench's plans)
                     "fatrop": {"print_level": 0, "tol": st.tol if st.tol else 1e-8,
-                               "mu_init": 1e-3, "max_iter": st.max_iter}}
+                               "mu_init": 1e-3, "max_iter": st.max_iter,
+                               "acceptable_iter": 3, "tol_acceptable": 1e-6}}
         ipopt = {"print_level": 0, "max_iter": st.max_iter, "sb": "yes",
                  "linear_solver": "mumps"}
         if st.backend == "ipopt-tuned":
