@@ -274,10 +274,9 @@ def draw_value(data, signal):
     return data.draw(st.floats(signal.minimum, signal.maximum), signal.name)
 
 
-@pytest.mark.parametrize("name", MESSAGE_NAMES)
-@HYPOTHESIS
-@given(data=st.data())
-def test_round_trip_random_in_range(name, data):
+def draw_signals(name: str, data) -> dict:
+    """In-range values for every application signal of a random multiplexer layout; choices
+    sometimes by name."""
     mux = data.draw(st.sampled_from(mux_values(name)), "mux")
     values = {}
     for signal in application_signals(name, mux):
@@ -287,6 +286,14 @@ def test_round_trip_random_in_range(name, data):
             values[signal.name] = str(data.draw(st.sampled_from(list(signal.choices.values()))))
         else:
             values[signal.name] = draw_value(data, signal)
+    return values
+
+
+@pytest.mark.parametrize("name", MESSAGE_NAMES)
+@HYPOTHESIS
+@given(data=st.data())
+def test_round_trip_random_in_range(name, data):
+    values = draw_signals(name, data)
     frame = packer_for(name).pack(name, values)
     decoded = parser_for(name).parse(frame, now_ns=123)
     assert decoded is not None and decoded.timestamp_ns == 123
@@ -300,15 +307,7 @@ def test_fast_path_bytes_and_values_equal_cantools(name, data):
     """The one-pass codec of plain messages writes the bytes of cantools' Message.encode and
     reads the values of Message.decode (the E2E and SecOC bytes aside, which cantools does not
     fill)."""
-    mux = data.draw(st.sampled_from(mux_values(name)), "mux")
-    values = {}
-    for signal in application_signals(name, mux):
-        if signal.is_multiplexer:
-            values[signal.name] = mux
-        elif signal.choices and data.draw(st.booleans(), f"{signal.name} by name"):
-            values[signal.name] = str(data.draw(st.sampled_from(list(signal.choices.values()))))
-        else:
-            values[signal.name] = draw_value(data, signal)
+    values = draw_signals(name, data)
     packer = Packer(DB, sender_of(name), secoc=False)
     frame = packer.pack(name, values)
     message = DB.get_message_by_name(name)
