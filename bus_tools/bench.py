@@ -75,9 +75,7 @@ def _shift(arrays: dict, old_start: float, new_start: float, ds: float, n: int) 
     return out
 
 
-def replay_planner(problems: list[dict], backend: str) -> list[dict]:
-    planner = MotionPlanner(settings=SolverSettings(backend=backend))
-    planner.warm_up()
+def replay_planner(problems: list[dict], planner: MotionPlanner) -> list[dict]:
     results, previous, scenario = [], None, None
     for prob in problems:
         if prob["scenario"] != scenario:
@@ -119,8 +117,9 @@ def _dist(values) -> tuple[float, float, float]:
 
 def bench_planner(backend: str, repetitions: int) -> dict:
     problems = collect_problems()
-    jit = MotionPlanner(settings=SolverSettings(backend=backend)).jit
-    runs = [replay_planner(problems, backend) for _ in range(repetitions + 1)][1:]
+    planner = MotionPlanner(settings=SolverSettings(backend=backend))
+    planner.warm_up()
+    runs = [replay_planner(problems, planner) for _ in range(repetitions + 1)][1:]
     base_runs = [replay_baseline(problems) for _ in range(max(repetitions, 1) + 1)][1:]
     solve = [r["solve_ms"] for run in runs for r in run]
     base_solve = [r["solve_ms"] for run in base_runs for r in run]
@@ -137,7 +136,7 @@ def bench_planner(backend: str, repetitions: int) -> dict:
                             for run in runs))
     return {
         "baseline": "casadi Opti (MX) + IPOPT defaults (MUMPS), warm primal start",
-        "backend": backend, "plans": len(problems), "jit": jit,
+        "backend": backend, "plans": len(problems), "jit": planner.jit,
         "solve_ms_median": med, "solve_ms_p99": p99, "solve_ms_max": mx,
         "baseline_solve_ms_median": base_med,
         "baseline_solve_ms_max": float(max(base_solve)),

@@ -468,7 +468,7 @@ class MotionPlanner:
             x0 = self._shifted(previous, start_s_m, previous.primal)
             x0[self._ix[0]] = start_state
             args["x0"] = np.clip(x0, lbx, ubx)
-            if previous.lam_x is not None and getattr(self, '_pass_multipliers', not self._mu_per_stage):
+            if previous.lam_x is not None and not self._mu_per_stage:
                 args["lam_x0"] = self._shifted(previous, start_s_m, previous.lam_x)
                 args["lam_g0"] = self._shifted_g(previous, start_s_m)
         else:
