@@ -245,7 +245,7 @@ def cmd_ecu(args) -> int:
         if args.report:
             _write_json(args.report, {"end_reason": result.end_reason,
                                       "safe_state": result.safe_state,
-                                      "planner_backend": node.planner.settings.backend,
+                                      "planner_backend": node.planner_backend,
                                       **result.bus})
         if recorder is not None:
             recorder.finish(node)

@@ -66,7 +66,8 @@ class ControllerSettings:
     paper uses the observed position at planning time)."""
     planner_worker: str = "thread"
     """Where a worker solves (real time, or ``overlap_solve``): ``thread`` in this process, or
-    ``process``: a separate process with its own planner. A thread shares the GIL, and the
+    ``process``: a separate process with its own planner, built from ``planner`` and
+    ``solver`` (the ``planner`` given to the Controller then only places the nodes). A thread shares the GIL, and the
     planner's Python and argument conversion around each solve (about 1 ms in pieces of
     0.2-0.4 ms) then delays the 1 kHz loop; a process costs one start (about 1 s) and the
     pickling of each problem and plan (tens of microseconds)."""
@@ -189,8 +190,7 @@ class Controller:
             self._executor = concurrent.futures.ProcessPoolExecutor(
                 1, mp_context=multiprocessing.get_context("spawn"),
                 initializer=_planner_process_init,
-                initargs=(settings.planner_thread_nice, self.planner.params,
-                          self.planner.settings))
+                initargs=(settings.planner_thread_nice, settings.planner, settings.solver))
             self._solve_fn = _solve_in_process
             # start it and wait for its planner now, not at the first trigger
             if not self._executor.submit(_ready_in_process).result(timeout=300):

@@ -131,6 +131,8 @@ class EcuNode:
         self.planner = planner or MotionPlanner(settings.controller.planner,
                                                 settings.controller.solver)
         self.planner.warm_up()
+        self.planner_backend = self.planner.settings.backend
+        """The NLP back end that plans (real time may switch it: ``realtime_backend``)."""
         self.controller: Controller | None = None
         self.result = EcuResult()
         self.recorder = recorder
@@ -169,13 +171,17 @@ class EcuNode:
         if self.controller is not None:
             return
         synchronous = mode != "realtime"
+        worker = (self.settings.controller.planner_worker if synchronous
+                  else self.settings.realtime_planner_worker)
+        solver = self.planner.settings
         backend = self.settings.realtime_backend
-        if not synchronous and backend and backend != self.planner.settings.backend:
-            log.info("real time: planning with %s instead of %s", backend,
-                     self.planner.settings.backend)
-            self.planner = MotionPlanner(self.planner.params,
-                                         replace(self.planner.settings, backend=backend))
-            self.planner.warm_up()
+        if not synchronous and backend and backend != solver.backend:
+            log.info("real time: planning with %s instead of %s", backend, solver.backend)
+            solver = replace(solver, backend=backend)
+            if worker != "process":  # a planner process builds its own from ``solver``
+                self.planner = MotionPlanner(self.planner.params, solver)
+                self.planner.warm_up()
+        self.planner_backend = solver.backend
         if not synchronous:
             from bus_tools.realtime import raise_priority
             log.info("ECU loop scheduling: %s", raise_priority())
@@ -187,9 +193,7 @@ class EcuNode:
             sys.setswitchinterval(0.0002)
         settings = replace(self.settings.controller, synchronous=synchronous,
                            overlap_solve=synchronous and self.settings.lockstep_overlap_solve,
-                           planner_worker=(self.settings.realtime_planner_worker
-                                           if not synchronous else
-                                           self.settings.controller.planner_worker))
+                           planner_worker=worker, planner=self.planner.params, solver=solver)
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
         if self._road is not None:
