@@ -316,21 +316,20 @@ class _FastLayout:
                                if signal.name not in E2E_SIGNALS)
         encode, decode = [], []
         for signal in message.signals:
-            conversion = signal.conversion
-            fast = spec.fast_limits.get(signal.name)
-            # fast: (name, lo, hi, offset, scale, signal); else the full check per value
-            encode.append((signal.name, *(fast if fast else (0.0, -1.0)),
-                           conversion.offset, conversion.scale, signal)
-                          if signal.name not in E2E_SIGNALS else None)
             if signal.name in E2E_SIGNALS:
-                continue
+                continue  # filled by the packer, checked by the parser
+            conversion = signal.conversion
+            # (name, lo, hi, offset, scale, signal); an empty range (0, -1) sends every value
+            # of a signal without a fast path through the full check
+            low, high = spec.fast_limits.get(signal.name, (0.0, -1.0))
+            encode.append((signal.name, low, high, conversion.offset, conversion.scale, signal))
             limits = spec.limits[signal.name]
             linear = not signal.choices and type(conversion).__name__ in (
                 "LinearConversion", "IdentityConversion")
             decode.append((signal.name, conversion.scale, conversion.offset,
                            limits.minimum - limits.tolerance, limits.maximum + limits.tolerance,
                            None if linear else conversion))
-        self.encode_plan = tuple(item for item in encode if item is not None)
+        self.encode_plan = tuple(encode)
         self.decode_plan = tuple(decode)
 
     def pack(self, raw: dict[str, int | float]) -> bytes:
@@ -636,14 +635,10 @@ class Parser:
                     self._latest_freshness[spec.name] = freshness
                 return self._reject(REJECT_SKIPPED_COUNTER, msg,
                                     f"{spec.name} counter {last_counter} -> {counter}")
-        if spec.fast is not None:
-            signals = self._fast_decode(spec, spec.fast, data, msg)
-            if signals is None:
-                return None
-        else:
-            signals = self._slow_decode(spec, data, msg)
-            if signals is None:
-                return None
+        signals = (self._fast_decode(spec, spec.fast, data, msg) if spec.fast is not None
+                   else self._slow_decode(spec, data, msg))
+        if signals is None:
+            return None  # rejected (and counted)
         if counter is not None:
             self._last_counter[spec.name] = counter
         if freshness is not None:
