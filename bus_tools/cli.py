@@ -202,7 +202,7 @@ def cmd_plant(args) -> int:
             recorder.finish(node)
             recorder.close()
     s = result.summary
-    print(f"plant: {s['end_reason']}; v at obstacle {s['v_at_obstacle_kmh']:.1f} km/h, "
+    print(f"plant: {s['end_reason']}; v at obstacle {_kmh_at_obstacle(s)}, "
           f"clearance {s['min_obstacle_clearance_m']:.2f} m, collision {s['collision']}, "
           f"off road {s['off_road']}, {s['plans']['count']} plans", file=sys.stderr)
     return 0
@@ -505,12 +505,17 @@ def _wait_for_file(path: Path, proc: subprocess.Popen, timeout_s: float) -> None
         time.sleep(0.05)
 
 
+def _kmh_at_obstacle(s: dict) -> str:
+    v = s.get("v_at_obstacle_kmh")
+    return "- (never reached)" if v is None else f"{v:.1f} km/h"
+
+
 def _print_summary(s: dict) -> None:
     bus = s.get("bus", {})
     plans = s.get("plans", {})
     print(f"scenario {s['scenario']} ({s['mode']}, {s['interface']}:{s['channel']}): "
           f"{s.get('end_reason', '')}")
-    print(f"  speed at the obstacle {s['v_at_obstacle_kmh']:.1f} km/h, clearance "
+    print(f"  speed at the obstacle {_kmh_at_obstacle(s)}, clearance "
           f"{s['min_obstacle_clearance_m']:.2f} m, max |e| {s['max_abs_e_m']:.2f} m, "
           f"collision {s['collision']}, off road {s['off_road']}")
     print(f"  final speed {s['final_speed_kmh']:.1f} km/h, max body slip "

@@ -13,7 +13,9 @@ class Judge:
     """Fed every plant tick; ``result()`` gives the summary fields that belong to the world.
 
     - ``v_at_obstacle_kmh``: speed when the centre of mass first reaches the obstacle's start
-      (linear interpolation between the two ticks around it; 0 if it never got there).
+      (linear interpolation between the two ticks around it); ``None`` (JSON null) when it never
+      got there (``reached_obstacle`` false), so a stop short of the obstacle never reads as
+      "reached at standstill".
     - ``min_obstacle_clearance_m``: min of e - emin(s, t) over the obstacle span (negative: a
       collision). Without an obstacle: min of e - emin over the whole run (the right road edge).
     - ``max_abs_e_m``, ``off_road`` (e outside [-w, w] anywhere outside the span), ``collision``,
@@ -72,7 +74,8 @@ class Judge:
         if self.scenario.obstacle is None or math.isinf(clearance):
             clearance = self.min_road_clearance_m if not math.isinf(self.min_road_clearance_m) else 0.0
         return {
-            "v_at_obstacle_kmh": float(self.v_at_obstacle_kmh or 0.0),
+            "v_at_obstacle_kmh": (None if self.v_at_obstacle_kmh is None
+                                  else float(self.v_at_obstacle_kmh)),
             "reached_obstacle": self.v_at_obstacle_kmh is not None,
             "min_obstacle_clearance_m": float(clearance),
             "max_abs_e_m": float(self.max_abs_e_m),

@@ -184,3 +184,20 @@ def test_world_ends_at_end_s_and_judges(model):
     assert result["collision"] is True
     assert result["min_obstacle_clearance_m"] == pytest.approx(-1.3, abs=1e-6)
     assert result["v_at_obstacle_kmh"] == pytest.approx(90.0, abs=0.5)
+
+
+def test_judge_reports_null_speed_at_an_obstacle_never_reached():
+    from plant.judge import Judge
+    judge = Judge(BUILTIN_SCENARIOS["straight"])
+    # braking to a stop at s = 15 m, short of the obstacle at 20 m
+    for k in range(16):
+        judge.observe(k * 0.1, float(k), 0.0, max(0.0, 15.0 - k), 0.0)
+    result = judge.result()
+    assert result["reached_obstacle"] is False
+    assert result["v_at_obstacle_kmh"] is None
+    # the same run going on through s = 20 m at 5 m/s: interpolated speed, reached
+    for k in range(16, 22):
+        judge.observe(k * 0.1, float(k), 0.0, 5.0, 0.0)
+    result = judge.result()
+    assert result["reached_obstacle"] is True
+    assert result["v_at_obstacle_kmh"] == pytest.approx(18.0)
