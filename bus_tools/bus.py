@@ -68,12 +68,15 @@ def open_bus(config: dict) -> can.BusABC:
     """Open the configured bus; failures become errors that name the interface and channel."""
     interface, channel = config.get("interface"), config.get("channel")
     if interface == "udp_multicast" and os.environ.get(ALLOW_HOST_MULTICAST_ENV) != "1":
-        from .netns import in_private_netns
+        from .netns import in_private_netns, non_private_interfaces
         if not in_private_netns():
+            others = ", ".join(non_private_interfaces()) or "none, not even lo"
             raise BusUnavailableError(
-                "udp_multicast outside a private network namespace would send multicast on this "
-                "machine's network: run inside one (as root, `moose-hil run` makes it), or set "
-                f"{ALLOW_HOST_MULTICAST_ENV}=1 if that network is yours to use")
+                f"udp_multicast with network interfaces other than lo here ({others}) would "
+                "send multicast on this machine's network: expected a private network "
+                "namespace whose only interface is lo (as root: `unshare -n`, then `ip link set "
+                "lo up` and `ip route add 224.0.0.0/4 dev lo`; `moose-hil run` makes one "
+                f"itself), or set {ALLOW_HOST_MULTICAST_ENV}=1 if that network is yours to use")
     try:
         bus = can.Bus(**config)
     except can.exceptions.CanInterfaceNotImplementedError as exc:
@@ -91,8 +94,12 @@ def open_bus(config: dict) -> can.BusABC:
             raise BusUnavailableError(
                 f"CAN channel {channel!r} does not exist: expected an existing SocketCAN "
                 f"interface that is up (`moose-hil vcan up` creates vcan0)") from exc
+        hint = ""
+        if interface == "udp_multicast":
+            hint = ("; expected lo up with the multicast range routed to it (`ip link set lo up "
+                    "&& ip route add 224.0.0.0/4 dev lo`)")
         raise BusUnavailableError(f"cannot open CAN interface {interface!r} channel "
-                                  f"{channel!r}: {exc}") from exc
+                                  f"{channel!r}: {exc}{hint}") from exc
     if interface == "socketcan":
         from .vcan import vcan_status
         status = vcan_status(str(channel))

@@ -74,6 +74,18 @@ def _add_controller_options(parser: argparse.ArgumentParser) -> None:
                              "its 2 m budgets on small machines)")
     parser.add_argument("--predictive-obstacle", action="store_true",
                         help="plan with the obstacle edge where it will be (default: observed)")
+    parser.add_argument("--controller", default="paper", choices=_controller_kinds(),
+                        help="paper: the paper's planner and follower (default); aeb: "
+                             "straight-line braking at the friction limit, never steering")
+    parser.add_argument("--mu-hat", type=float, metavar="MU",
+                        help="the ECU's friction estimate (default: the paper's 1.07); the "
+                             "planner plans with it and the follower scales its tyre friction "
+                             "by MU / 1.07")
+
+
+def _controller_kinds() -> tuple[str, ...]:
+    from ecu.variants import CONTROLLER_KINDS
+    return CONTROLLER_KINDS
 
 
 def _bus_config(args) -> dict:
@@ -220,8 +232,14 @@ def cmd_ecu(args) -> int:
     config = _bus_config(args)
     auto = args.planner_backend == "auto"
     backend = "ipopt" if auto else args.planner_backend
-    controller = replace(ControllerSettings(), solver=SolverSettings(backend=backend),
-                         predictive_obstacle=args.predictive_obstacle)
+    from ecu.variants import VariantError, controller_settings
+    try:
+        controller = controller_settings(
+            args.controller, args.mu_hat,
+            replace(ControllerSettings(), solver=SolverSettings(backend=backend),
+                    predictive_obstacle=args.predictive_obstacle))
+    except VariantError as exc:
+        raise CliError(str(exc)) from exc
     settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s,
                            stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None,
                            realtime_backend="fatrop" if auto else None)
@@ -245,6 +263,8 @@ def cmd_ecu(args) -> int:
         if args.report:
             _write_json(args.report, {"end_reason": result.end_reason,
                                       "safe_state": result.safe_state,
+                                      "controller": controller.kind,
+                                      "mu_hat": controller.planner.mu_hat,
                                       "planner_backend": node.planner_backend,
                                       **result.bus})
         if recorder is not None:
@@ -306,10 +326,15 @@ def cmd_run(args) -> int:
     interface_named = bool(args.interface or os.environ.get("CAN_INTERFACE") or
                            os.environ.get("CAN_CONFIG") or args.can_config)
     config = _bus_config(args)
-    if config["interface"] == "socketcan" and not interface_named and not in_private_netns():
+    if config["interface"] == "socketcan" and not interface_named:
         if not socketcan_available():
             print("moose-hil: this kernel has no SocketCAN (CONFIG_CAN not set): vcan0 cannot "
                   "exist here.", file=sys.stderr)
+            if in_private_netns():  # whoever made it: lo is the only interface here
+                print("moose-hil: this network namespace is private (lo only): running both "
+                      "nodes over udp_multicast here.", file=sys.stderr)
+                args.interface = "udp_multicast"
+                return _launch(args, _bus_config(args))
             if os.geteuid() == 0 and can_unshare():
                 print("moose-hil: running both nodes over udp_multicast inside a private network "
                       "namespace instead (no packet can leave this machine).", file=sys.stderr)
@@ -405,6 +430,9 @@ def _launch(args, config: dict) -> int:
             ecu_cmd += ["--faults", args.faults]
         if args.predictive_obstacle:
             ecu_cmd.append("--predictive-obstacle")
+        ecu_cmd += ["--controller", args.controller]
+        if args.mu_hat is not None:
+            ecu_cmd += ["--mu-hat", repr(args.mu_hat)]
         procs["ecu"] = subprocess.Popen(ecu_cmd, env=env)
         plant_cmd = [*_self_command(), *debug, "plant", *bus_args, *secoc_args,
                      "--scenario", args.scenario,
@@ -449,6 +477,7 @@ def _launch(args, config: dict) -> int:
     if ecu_report.exists():
         ecu = json.loads(ecu_report.read_text())
         summary["ecu"] = {"end_reason": ecu.get("end_reason"), "safe_state": ecu.get("safe_state"),
+                          "controller": ecu.get("controller"), "mu_hat": ecu.get("mu_hat"),
                           "planner_backend": ecu.get("planner_backend"),
                           "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
                           "rejected_by_reason": ecu.get("rejected_by_reason")}

@@ -66,30 +66,43 @@ def interfaces() -> list[str]:
     return [name for _, name in socket.if_nameindex()]
 
 
+def non_private_interfaces(names: list[str] | None = None) -> list[str]:
+    """The interfaces that make this network namespace non-private: every one but ``lo``."""
+    return [name for name in (interfaces() if names is None else names) if name != "lo"]
+
+
 def in_private_netns() -> bool:
-    """True when started by :func:`private_netns_command` and ``lo`` is the only interface."""
-    if os.environ.get(NETNS_ENV) != "1":
-        return False
+    """True when ``lo`` is the only network interface here: nothing sent can leave the machine.
+
+    Decided by the interfaces alone, whoever made the namespace (``moose-hil run``'s own
+    re-exec, or a user's ``unshare -n``). ``MOOSE_HIL_NETNS=1`` (set by
+    :func:`private_netns_command`) is only a hint: with other interfaces present it is ignored
+    and a warning names them.
+    """
     names = interfaces()
-    if names != ["lo"]:
-        log.warning("%s=1 but the namespace has interfaces %s: not private", NETNS_ENV, names)
+    others = non_private_interfaces(names)
+    if others:
+        if os.environ.get(NETNS_ENV) == "1":
+            log.warning("%s=1 but the namespace has interfaces %s: not private", NETNS_ENV,
+                        ", ".join(others))
+        return False
+    if "lo" not in names:
         return False
     return True
 
 
 def require_private_netns() -> None:
-    """Raise :class:`NetnsError` unless running in a private network namespace.
+    """Raise :class:`NetnsError` unless ``lo`` is the only interface here.
 
     Call it before opening a udp_multicast bus so that no multicast ever reaches a real
     network interface.
     """
     if not in_private_netns():
         raise NetnsError(
-            "udp_multicast is only used inside a private network namespace "
-            f"(interfaces here: {', '.join(interfaces())}); run the command through "
-            f"bus_tools.netns.private_netns_command(), as root: "
-            f"unshare -n -- sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo "
-            f"&& export {NETNS_ENV}=1 && exec \"$@\"' sh COMMAND..."
+            "udp_multicast is only used inside a private network namespace, one whose only "
+            f"interface is lo (here also: {', '.join(non_private_interfaces()) or 'no lo'}); "
+            "as root: unshare -n -- sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev "
+            "lo && exec \"$@\"' sh COMMAND... (or `moose-hil run`, which does it itself)"
         )
 
 

@@ -149,6 +149,47 @@ def test_private_netns_has_only_lo_and_multicast_route():
     assert json.loads(out) == [["lo"], True, "1"]
 
 
+def test_only_lo_is_private_and_anything_else_is_refused_by_name(monkeypatch):
+    monkeypatch.delenv(netns.NETNS_ENV, raising=False)
+    monkeypatch.setattr(netns, "interfaces", lambda: ["lo"])
+    assert netns.in_private_netns()  # no marker needed: the interfaces decide
+    netns.require_private_netns()
+    monkeypatch.setattr(netns, "interfaces", lambda: ["lo", "eth0", "wlan1"])
+    monkeypatch.setenv(netns.NETNS_ENV, "1")  # the marker is a hint, never a condition
+    assert not netns.in_private_netns()
+    with pytest.raises(netns.NetnsError, match="eth0, wlan1"):
+        netns.require_private_netns()
+    from bus_tools.bus import BusUnavailableError, open_bus
+    monkeypatch.delenv("MOOSE_HIL_ALLOW_HOST_MULTICAST", raising=False)
+    with pytest.raises(BusUnavailableError, match=r"other than lo here \(eth0, wlan1\)"):
+        open_bus(netns.udp_multicast_bus_kwargs())
+
+
+USER_NETNS_PROBE = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from bus_tools import netns
+from bus_tools.bus import open_bus
+bus = open_bus(netns.udp_multicast_bus_kwargs())
+bus.shutdown()
+print(json.dumps([netns.interfaces(), netns.in_private_netns()]))
+"""
+
+
+@needs_unshare
+def test_a_namespace_made_by_the_user_with_unshare_is_private():
+    # what a user types, without the project's marker variable: only lo, multicast routed to it
+    ip = netns._which("ip")
+    env = {k: v for k, v in os.environ.items() if k != netns.NETNS_ENV}
+    proc = subprocess.run(
+        [netns._which("unshare"), "-n", "--", "/bin/sh", "-c",
+         f'{ip} link set lo up && {ip} route add 224.0.0.0/4 dev lo && exec "$@"', "sh",
+         sys.executable, "-c", USER_NETNS_PROBE, str(REPO)],
+        capture_output=True, text=True, timeout=30, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout) == [["lo"], True]
+
+
 @needs_unshare
 @pytest.mark.slow
 def test_two_processes_exchange_fd_frames_over_udp_multicast():
