@@ -48,6 +48,13 @@ def _add_recording_options(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer")
 
 
+def _add_log_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log", metavar="PATH", action="append",
+                        help="log every frame to PATH, the format by its suffix (python-can's "
+                             "writers): .blf .asc .log (candump) .csv .trc .mf4 (with asammdf); "
+                             "repeatable")
+
+
 def _add_secoc_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("command authentication (AUTOSAR SecOC style)")
     group.add_argument("--secoc-key-file", metavar="PATH",
@@ -185,7 +192,9 @@ def cmd_plant(args) -> int:
         lockstep_resend_ms=50.0 if (faults.drop or faults.corrupt) else 0.0,
         stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "plant" else None)
     injector = FaultInjector(faults, salt=1) if faults.any_frame_faults else None
-    node_bus = NodeBus(open_bus(config), "PLANT", faults=injector, secoc=_secoc(args))
+    frame_log = _frame_log(args, config)
+    node_bus = NodeBus(open_bus(config), "PLANT", faults=injector, secoc=_secoc(args),
+                       frame_log=frame_log)
     recorder = _recorder_for(args, "plant")
     node = PlantNode(node_bus, scenario, settings, config, recorder=recorder)
     if recorder is not None:
@@ -230,6 +239,7 @@ def cmd_ecu(args) -> int:
     from .faults import FaultInjector, parse_faults
     faults = parse_faults(args.faults)
     config = _bus_config(args)
+    frame_log = _frame_log(args, config)  # a bad --log is named before the planner is built
     auto = args.planner_backend == "auto"
     backend = "ipopt" if auto else args.planner_backend
     from ecu.variants import VariantError, controller_settings
@@ -245,7 +255,8 @@ def cmd_ecu(args) -> int:
                            realtime_backend="fatrop" if auto else None)
     planner = MotionPlanner(controller.planner, controller.solver)
     injector = FaultInjector(faults, salt=2) if faults.any_frame_faults else None
-    node_bus = NodeBus(open_bus(config), "ECU", faults=injector, secoc=_secoc(args))
+    node_bus = NodeBus(open_bus(config), "ECU", faults=injector, secoc=_secoc(args),
+                       frame_log=frame_log)
     recorder = _recorder_for(args, "ecu")
     node = EcuNode(node_bus, settings, planner=planner, recorder=recorder)
     print(f"ecu: on {config['interface']}:{config['channel']}, planner {args.planner_backend}; "
@@ -275,24 +286,51 @@ def cmd_ecu(args) -> int:
     return 0
 
 
+def _log_channel(config: dict) -> str:
+    """The channel name frames are logged under: the SocketCAN interface, else can0."""
+    return str(config.get("channel")) if config.get("interface") == "socketcan" else "can0"
+
+
+def _log_paths(args) -> list[Path]:
+    """Every ``--log``, each checked (suffix, writer installed), no repeats (``--candump``
+    included)."""
+    from .framelog import check_log_path
+    paths = [check_log_path(path) for path in getattr(args, "log", None) or ()]
+    seen: set[Path] = set()
+    for path in [*paths, *([Path(args.candump)] if getattr(args, "candump", None) else [])]:
+        if path.resolve() in seen:
+            raise CliError(f"log file {str(path)!r} given twice: expected each --log / "
+                           "--candump path once")
+        seen.add(path.resolve())
+    return paths
+
+
+def _frame_log(args, config: dict):
+    """The node's own bus log (``--log``), or None."""
+    paths = _log_paths(args)
+    if not paths:
+        return None
+    from .framelog import FrameLog
+    return FrameLog(paths, channel=_log_channel(config))
+
+
 def cmd_record(args) -> int:
-    """The bus recorder: every frame on the bus in candump -L format (python-can's writer)."""
-    import can
+    """The bus recorder: every frame on the bus, to each log (python-can's writers by suffix:
+    candump -L for ``--candump``)."""
     from .bus import open_bus
+    from .framelog import FrameLog
+    paths = _log_paths(args)
+    if not paths and not args.candump:
+        raise CliError("nothing to record to: expected --candump PATH or --log PATH")
     config = _bus_config(args)
+    frame_log = FrameLog(paths, channel=_log_channel(config), candump=args.candump)
     bus = open_bus(config)
-    channel_name = str(config.get("channel")) if config.get("interface") == "socketcan" else \
-        "can0"
-    path = Path(args.candump)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    writer = can.CanutilsLogWriter(str(path), channel=channel_name)
     stop = {"flag": False}
 
     def _stop(signum, frame):
         stop["flag"] = True
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    count = 0
     ready = Path(args.ready_file) if args.ready_file else None
     if ready:
         ready.write_text("ready\n")
@@ -300,13 +338,69 @@ def cmd_record(args) -> int:
         while not stop["flag"]:
             msg = bus.recv(0.1)
             if msg is not None:
-                msg.channel = channel_name
-                writer.on_message_received(msg)
-                count += 1
+                frame_log.write(msg)
     finally:
-        writer.stop()
+        frame_log.close()
         bus.shutdown()
-    print(f"record: {count} frames to {path}", file=sys.stderr)
+    print(f"record: {frame_log.count} frames to "
+          f"{', '.join(str(p) for p in frame_log.paths)}", file=sys.stderr)
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """The campaign (docs/campaign.md): the spec's runs on Dask, the results in --out."""
+    from .campaign.engine import SweepError, run_sweep
+    from .campaign.spec import SweepSpecError, load_spec
+    try:
+        spec = load_spec(args.spec)
+    except SweepSpecError as exc:
+        raise CliError(str(exc)) from exc
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers {args.workers}: expected at least 1")
+    if args.workers is not None and args.scheduler:
+        raise CliError("--workers and --scheduler: expected one of them (an existing cluster "
+                       "has its own workers)")
+    shown = {"dashboard": False, "last": 0.0}
+    tty = sys.stderr.isatty()
+
+    def on_progress(p) -> None:
+        if args.quiet:
+            return
+        if p.dashboard and not shown["dashboard"]:
+            print(f"sweep: dashboard {p.dashboard}", file=sys.stderr)
+            shown["dashboard"] = True
+        now = time.monotonic()
+        if not tty and p.done < p.total and now - shown["last"] < 5.0:
+            return
+        shown["last"] = now
+        width = 30
+        filled = int(width * p.done / max(p.total, 1))
+        eta = f"ETA {p.eta_s:.0f} s" if p.eta_s is not None else f"{p.elapsed_s:.0f} s"
+        line = (f"[{'#' * filled}{'.' * (width - filled)}] {p.done}/{p.total} runs, "
+                f"safe {p.safe}, unsafe {p.unsafe}, errors {p.errors}, {eta}")
+        print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr,
+              flush=True)
+
+    try:
+        outcome = run_sweep(spec, Path(args.out), workers=args.workers,
+                            scheduler=args.scheduler, resume=args.resume,
+                            on_progress=on_progress, batch_size=args.batch_size)
+    except SweepError as exc:
+        raise CliError(str(exc)) from exc
+    finally:
+        if tty and not args.quiet:
+            print(file=sys.stderr)
+    s = outcome.summary
+    if not args.quiet:
+        print(f"sweep {spec.name}: {s['runs']} runs ({outcome.reused} from before) in "
+              f"{s['wall_time_s']:.1f} s -> {args.out}/results.parquet, summary.json, "
+              "envelope.png")
+        for controller, c in s["counts"].items():
+            print(f"  {controller:8s} safe {c['safe']}, unsafe {c['unsafe']} (collision "
+                  f"{c['collision']}, off road {c['off_road']}, runaway {c['runaway']}), "
+                  f"errors {c['errors']}")
+        if s["failures"]:
+            print(f"  {s['failures']} failures to replay: {args.out}/failures/replay.sh")
     return 0
 
 
@@ -323,6 +417,7 @@ def _self_command() -> list[str]:
 def cmd_run(args) -> int:
     from .netns import can_unshare, in_private_netns, private_netns_command
     from .vcan import socketcan_available, vcan_ready
+    _log_paths(args)  # a bad --log is named now, not after the run
     interface_named = bool(args.interface or os.environ.get("CAN_INTERFACE") or
                            os.environ.get("CAN_CONFIG") or args.can_config)
     config = _bus_config(args)
@@ -416,10 +511,12 @@ def _launch(args, config: dict) -> int:
     started = time.perf_counter()
     interrupted = False
     try:
-        if args.candump:
+        if args.candump or args.log:
             ready = workdir / "recorder.ready"
+            log_args = [*(["--candump", args.candump] if args.candump else []),
+                        *(arg for path in args.log or () for arg in ("--log", path))]
             procs["recorder"] = subprocess.Popen(
-                [*_self_command(), *debug, "record", *bus_args, "--candump", args.candump,
+                [*_self_command(), *debug, "record", *bus_args, *log_args,
                  "--ready-file", str(ready)], env=env)
             _wait_for_file(ready, procs["recorder"], 30.0)
         ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, *secoc_args,
@@ -501,6 +598,8 @@ def _launch(args, config: dict) -> int:
         summary["figures"] = [str(p) for p in paths]
     if args.candump:
         summary["candump"] = args.candump
+    if args.log:
+        summary["logs"] = list(args.log)
     if args.summary:
         _write_json(args.summary, summary)
     _print_summary(summary)
@@ -575,6 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--figures", metavar="DIR", help="write the paper's figures as PNG")
     run.add_argument("--summary", metavar="PATH", help="write the run summary JSON")
     run.add_argument("--candump", metavar="PATH", help="log every frame in candump -L format")
+    _add_log_option(run)
     run.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     run.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
     _add_secoc_options(run)
@@ -590,6 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     plant.add_argument("--summary", metavar="PATH", help="write the run summary JSON")
     plant.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
     plant.add_argument("--plan-diagnostics", metavar="PATH", help="save ECU_PLAN_DIAG (json)")
+    _add_log_option(plant)
     _add_secoc_options(plant)
     plant.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     plant.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
@@ -605,6 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--recording-id", help="Rerun recording id shared with the plant")
     ecu.add_argument("--trace", metavar="PATH", help="save the per-tick trace (npz)")
     ecu.add_argument("--plans", metavar="PATH", help="save every plan (json)")
+    _add_log_option(ecu)
     _add_secoc_options(ecu)
     ecu.add_argument("--wait-for-plant-s", type=float, default=120.0)
     ecu.add_argument("--faults", metavar="SPEC", help="fault injection on the ECU's frames")
@@ -612,9 +714,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_controller_options(ecu)
     ecu.set_defaults(func=cmd_ecu)
 
-    record = sub.add_parser("record", help="log every frame on the bus (candump -L format)")
+    record = sub.add_parser("record", help="log every frame on the bus (candump -L, BLF, ASC, "
+                                           "TRC, CSV, MF4)")
     _add_bus_options(record)
-    record.add_argument("--candump", required=True, metavar="PATH")
+    record.add_argument("--candump", metavar="PATH", help="candump -L format")
+    _add_log_option(record)
     record.add_argument("--ready-file", help=argparse.SUPPRESS)
     record.set_defaults(func=cmd_record)
 
@@ -632,6 +736,23 @@ def build_parser() -> argparse.ArgumentParser:
                          help="CAN FD data-phase bit rate")
     busload.add_argument("--dbc", help="DBC file (default: dbc/moose_hil.dbc)")
     busload.set_defaults(func=cmd_busload)
+
+    sweep = sub.add_parser("sweep", help="map where the controller is safe: a campaign of "
+                                         "runs on Dask (docs/campaign.md)")
+    sweep.add_argument("spec", metavar="SPEC.toml", help="the sweep file")
+    sweep.add_argument("--out", required=True, metavar="DIR",
+                       help="results.parquet, summary.json, envelope.png, failures/")
+    sweep.add_argument("--workers", type=int, metavar="N",
+                       help="worker processes of the local cluster (default: one per core)")
+    sweep.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="an existing Dask cluster (default: $DASK_SCHEDULER_ADDRESS, else "
+                            "a local cluster)")
+    sweep.add_argument("--resume", action="store_true",
+                       help="go on with the results already in DIR (skips the runs done)")
+    sweep.add_argument("--batch-size", type=int, default=32, metavar="N",
+                       help="write results every N runs (and every 10 s)")
+    sweep.add_argument("-q", "--quiet", action="store_true", help="no progress, no report")
+    sweep.set_defaults(func=cmd_sweep)
 
     bench = sub.add_parser("bench", help="benchmark every real-time budget")
     bench.add_argument("--json", metavar="PATH", help="write the results (contract JSON)")

@@ -22,7 +22,7 @@ class NodeBus:
     """A DBC node (``ECU`` or ``PLANT``) on an open python-can bus."""
 
     def __init__(self, bus: can.BusABC, node: str, db=None, max_delta_counter: int = 1,
-                 faults=None, secoc=None) -> None:
+                 faults=None, secoc=None, frame_log=None) -> None:
         self.bus = bus
         self.node = node
         self.db = db or load_database()
@@ -33,6 +33,12 @@ class NodeBus:
         self.frames_sent = 0
         self.send_errors = 0
         self.faults = faults  # a bus_tools.faults.FaultInjector for this node's frames, or None
+        # a bus_tools.framelog.FrameLog: every frame this node puts on the bus and every frame
+        # it receives from others (udp_multicast hands a node its own frames back: not twice)
+        self.frame_log = frame_log or None
+        self._echoes_own = type(bus).__name__ == "UdpMulticastBus"
+        self._own_ids = {(m.frame_id, bool(m.is_extended_frame)) for m in self.db.messages
+                         if node in m.senders}
 
     def send(self, message_name: str, signals: dict) -> can.Message:
         msg = self.packer.pack(message_name, signals)
@@ -48,6 +54,8 @@ class NodeBus:
             self._send_now(out, count=False)
 
     def _send_now(self, msg: can.Message, count: bool = True) -> None:
+        if self.frame_log is not None:
+            msg.timestamp = time.time()
         try:
             self.bus.send(msg)
         except can.CanOperationError as exc:
@@ -58,6 +66,14 @@ class NodeBus:
                 "up") from exc
         if count:
             self.frames_sent += 1
+        if self.frame_log is not None:
+            self.frame_log.write(msg)
+
+    def defer_log(self) -> None:
+        """Keep the frame log in memory until the bus is closed (real time: no file writes
+        inside the 1 ms loop)."""
+        if self.frame_log is not None:
+            self.frame_log.defer()
 
     def _release_delayed(self) -> float | None:
         """Send delayed frames that are due; seconds until the next one (None: none waiting)."""
@@ -81,6 +97,10 @@ class NodeBus:
                                       f"receiving failed ({exc})") from exc
         if msg is None:
             return None
+        if self.frame_log is not None and not (
+                self._echoes_own and (msg.arbitration_id, bool(msg.is_extended_id))
+                in self._own_ids):
+            self.frame_log.write(msg)
         return self.parser.parse(msg, time.monotonic_ns())
 
     def recv_until(self, deadline_ns: int):
@@ -119,3 +139,5 @@ class NodeBus:
             self.bus.shutdown()
         except Exception:  # noqa: BLE001 - shutting down a broken bus must not mask the cause
             log.debug("bus shutdown failed", exc_info=True)
+        if self.frame_log is not None:
+            self.frame_log.close()

@@ -183,6 +183,7 @@ class EcuNode:
                 self.planner.warm_up()
         self.planner_backend = solver.backend
         if not synchronous:
+            self.nb.defer_log()  # a --log is written after the run, not inside a tick
             from bus_tools.realtime import raise_priority
             log.info("ECU loop scheduling: %s", raise_priority())
             # no cyclic garbage collection pauses in the 1 kHz loop (re-enabled at the end)

@@ -357,6 +357,7 @@ class PlantNode:
             self._wait_for_ecu()
             run_start = time.perf_counter()
             if self.settings.mode == "realtime":
+                self.nb.defer_log()  # a --log is written after the run, not inside a tick
                 self._try_realtime_priority()
                 # no cyclic garbage collection inside the 1 ms loop: a full collection pauses
                 # for milliseconds; the run's few thousand objects are collected afterwards
