@@ -103,6 +103,11 @@ class SolverSettings:
     scenarios take at most about 80 from a warm start)."""
     rescue_mu_init: float = 0.1
     """fatrop with ``rescue``: the second attempt's initial barrier parameter."""
+    friction_offset: bool = True
+    """Solve for the friction slack as its offset from mu_hat, mu = mu_hat + dmu (the same NLP
+    (12), another variable): c_mu (mu - mu_hat)^2 with c_mu = 1e10 has a gradient of
+    2 c_mu ulp(mu) = 4.4e-6 per unit in the last place of mu near 1.07, more than IPOPT's
+    tolerance allows, while dmu ~ 1e-7 carries its own 16 digits. False: mu itself."""
     jit: bool | None = None
     """Compile the NLP's functions (objective, constraints, their derivatives) to C with -O3.
     None: for fatrop, when ccache and a C compiler are found (the first build compiles for
@@ -273,8 +278,13 @@ class MotionPlanner:
         par_emin = ca.SX.sym("emin", n + 1)
         par_emax = ca.SX.sym("emax", n + 1)
 
-        def mu_of(i):
+        self._mu_offset = p.mu_hat if self.settings.friction_offset else 0.0
+
+        def slack_of(i):  # the decision variable: mu, or dmu = mu - mu_hat
             return xs[i][N_X] if self._mu_per_stage else mu_single
+
+        def mu_of(i):
+            return slack_of(i) + p.mu_hat if self.settings.friction_offset else slack_of(i)
 
         objective = 0
         for i in range(n + 1):
@@ -282,7 +292,8 @@ class MotionPlanner:
             p_left = ca.fmax(e_i - par_emax[i] + p.e_margin_m, 0)              # (10a)
             p_right = ca.fmax(par_emin[i] - e_i + p.e_margin_m, 0)             # (10b)
             objective += w_i + p.c_e * p_left**2 + p.c_e * p_right**2
-        objective += p.c_mu * (mu_of(0) - p.mu_hat) ** 2  # once, not inside the sum
+        friction_excess = slack_of(0) if self.settings.friction_offset else mu_of(0) - p.mu_hat
+        objective += p.c_mu * friction_excess ** 2  # (11), once, not inside the sum
 
         constraints, lbg, ubg, equality = [], [], [], []
         for i in range(n):
@@ -412,7 +423,7 @@ class MotionPlanner:
         z[self._ix[:, 0]] = 0.5 * (emin + emax)
         z[self._ix[:, 2]] = max(start_state[2], self.params.w_min_m2ps2)
         z[self._ix[0]] = start_state
-        z[self._imu] = self.params.mu_hat
+        z[self._imu] = self.params.mu_hat - self._mu_offset
         return z
 
     def _shifted(self, previous: Plan, start_s_m: float, vector: np.ndarray) -> np.ndarray:
@@ -455,7 +466,7 @@ class MotionPlanner:
         ubx[self._ix[:, 1]] = p.sigma_max_rad
         lbx[self._ix[:, 2]] = p.w_min_m2ps2
         ubx[self._iu[:, 0]] = 0.0                                               # (12f) av <= 0
-        lbx[self._imu] = 0.0
+        lbx[self._imu] = -self._mu_offset                                       # mu >= 0
         lbx[self._ix[0]] = start_state                                          # (12b) x_0 = x_s
         ubx[self._ix[0]] = start_state
         # the start node is fixed: its e may lie outside [emin, emax] only if the car already is
@@ -489,7 +500,8 @@ class MotionPlanner:
         plan = Plan(
             plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
             e=z[self._ix[:, 0]], sigma=z[self._ix[:, 1]], w=z[self._ix[:, 2]],
-            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]], mu=float(z[self._imu[0]]),
+            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]],
+            mu=float(z[self._imu[0]]) + self._mu_offset,
             objective=float(sol["f"]) / self._objective_scale, status=status, success=success,
             iterations=iterations, solve_s=solve_s, max_violation=violation,
             attempts=attempts,

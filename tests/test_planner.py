@@ -128,3 +128,22 @@ def test_every_plan_of_the_four_scenarios_converges_with_fatrop():
         assert plans and all(r.success for r in plans), (name, [(r.plan_id, r.status)
                                                                for r in plans if not r.success])
         assert not result.summary["collision"] and not result.summary["off_road"]
+
+
+def test_the_friction_slack_solved_as_its_offset_converges_where_mu_itself_stalls():
+    """70 km/h, the moose 20 m ahead: the first plan stops the particle before the obstacle.
+    Solved for mu itself, IPOPT stalls at its iteration limit with the dual infeasibility of mu
+    stuck at 2 c_mu ulp(mu) ~ 2e-6; solved for dmu = mu - mu_hat it converges to the same
+    objective (section 2, (11))."""
+    from ecu.planner import SolverSettings
+    v0 = 70.0 / 3.6  # the controller's first start state: 2 m of straight braking
+    state = predict_start_state(P, braking_plan(0.0, v0, P), STRAIGHT.kappa_at, 0.0,
+                                np.array([0.0, 0.0, v0**2]), 2.0)
+    stalled = solve(MotionPlanner(settings=SolverSettings(friction_offset=False)), 2.0, state,
+                    obstacle=MOOSE)
+    assert stalled.status == "Maximum_Iterations_Exceeded"
+    offset = solve(MotionPlanner(), 2.0, state, obstacle=MOOSE)
+    assert offset.success and offset.status == "Solve_Succeeded"
+    assert offset.iterations < 150
+    assert offset.objective == pytest.approx(stalled.objective, rel=1e-8)
+    assert offset.mu == pytest.approx(stalled.mu, abs=1e-9)
