@@ -360,6 +360,10 @@ def cmd_sweep(args) -> int:
     if args.workers is not None and args.scheduler:
         raise CliError("--workers and --scheduler: expected one of them (an existing cluster "
                        "has its own workers)")
+    if not args.debug:  # Dask's own INFO lines would bury the progress bar
+        for name in ("distributed", "distributed.scheduler", "distributed.nanny",
+                     "distributed.core", "distributed.http.proxy", "distributed.worker"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     shown = {"dashboard": False, "last": 0.0}
     tty = sys.stderr.isatty()
 

@@ -83,6 +83,11 @@ class ControllerSettings:
     another process wants the CPU)."""
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
+    kind: str = "paper"
+    """Which controller: ``paper`` (the planner and follower of EQUATIONS.md sections 2-3) or
+    ``aeb``: the baseline every new car has, straight-line braking at the friction limit from
+    detection through the same follower (av = -mu_hat g, a_perp = 0: theta_s = 180 deg, step
+    10's brake torques), never planning and never steering (steering rate 0)."""
 
 
 @dataclass
@@ -332,7 +337,11 @@ class Controller:
         time_s = time_ns * 1e-9
         speed = math.hypot(meas.vx, meas.vy)
         p = self.settings.planner
-        if self.road is not None and self.obstacle is not None and not self._handed_over:
+        aeb = self.settings.kind == "aeb"
+        if aeb and self.obstacle is not None and self.active is None:
+            self.active = braking_plan(s, speed, p, plan_id=0, status="aeb_braking")
+        if self.road is not None and self.obstacle is not None and not self._handed_over \
+                and not aeb:
             if self._next_trigger_s is None:
                 self._next_trigger_s = s  # detection: the first 2 m are straight-line braking
                 self.active = braking_plan(s, speed, p, plan_id=0)
@@ -355,6 +364,8 @@ class Controller:
         self.last_reference = (av, a_perp, sigma_ref)
         out = follower_step(self.settings.follower, self.follower_state, meas, av, a_perp,
                             sigma_ref, dt_s)
+        if aeb:
+            out.steer_rate_radps = 0.0  # brakes only: the steering wheel stays where it is
         self.last_output = out
         return out
 

@@ -65,19 +65,22 @@ N_OUTPUTS = len(OUTPUT_NAMES)
 _MIN_SLIP_SPEED_MPS = 0.1
 
 
-def _magic_formula(params: VehicleParams, wheel: int, slip_ratio, slip_angle):
-    """Tyre forces per unit load (44)-(49): returns (Fx_i/Fz_i, Fy_i/Fz_i)."""
+def _magic_formula(params: VehicleParams, wheel: int, slip_ratio, slip_angle, friction=1.0):
+    """Tyre forces per unit load (44)-(49): returns (Fx_i/Fz_i, Fy_i/Fz_i).
+
+    ``friction`` scales the peak friction coefficients mux and muy of every tyre (a wet or icy
+    road; 1.0: Table 2's dry road, where mux * 1.0 is exactly mux and nothing changes)."""
     t = params.tyres[wheel]
     bk = t.bx * slip_ratio
-    fx0 = t.mux * ca.sin(t.cx * ca.atan(bk - t.ex * (bk - ca.atan(bk))))
+    fx0 = (t.mux * friction) * ca.sin(t.cx * ca.atan(bk - t.ex * (bk - ca.atan(bk))))
     ba = t.by * slip_angle
-    fy0 = t.muy * ca.sin(t.cy * ca.atan(ba - t.ey * (ba - ca.atan(ba))))
+    fy0 = (t.muy * friction) * ca.sin(t.cy * ca.atan(ba - t.ey * (ba - ca.atan(ba))))
     gx = ca.cos(t.cxa * ca.atan(t.bx1 * ca.cos(ca.atan(t.bx2 * slip_ratio)) * slip_angle))
     gy = ca.cos(t.cyk * ca.atan(t.by1 * ca.cos(ca.atan(t.by2 * slip_angle)) * slip_ratio))
     return gx * fx0, gy * fy0
 
 
-def _rhs(params: VehicleParams, x, u, kappa_road):
+def _rhs(params: VehicleParams, x, u, kappa_road, friction=1.0):
     """Right-hand side and outputs of the semi-explicit DAE, with Fz solved exactly."""
     p = params
     s, e, dpsi, vx, vy, r, delta = (x[i] for i in range(7))
@@ -97,7 +100,7 @@ def _rhs(params: VehicleParams, x, u, kappa_road):
         alpha_dot.append(vxi / p.relaxation_length_m * (-ca.atan(vyi / vxi_safe) - alpha[i]))  # (42)
         kappa_i = (p.wheel_radius_m * omega[i] - vxi) / vxi_safe                                # (43)
         slip.append(kappa_i)
-        fx_unit, fy_unit = _magic_formula(p, i, kappa_i, alpha[i])
+        fx_unit, fy_unit = _magic_formula(p, i, kappa_i, alpha[i], friction)
         fxu.append(fx_unit)
         fyu.append(fy_unit)
         # chassis-frame force per unit load (26a)-(26b)
@@ -223,32 +226,36 @@ class PlantModel:
 
     @cached_property
     def rhs_function(self) -> ca.Function:
+        """(x, u, kappa, friction) -> (xdot, y); ``friction`` scales every tyre's mux and muy."""
         x = ca.SX.sym("x", N_STATES)
         u = ca.SX.sym("u", N_INPUTS)
         kappa = ca.SX.sym("kappa")
-        xdot, y = _rhs(self.params, x, u, kappa)
-        return ca.Function("double_track_rhs", [x, u, kappa], [xdot, y],
-                           ["x", "u", "kappa"], ["xdot", "y"])
+        friction = ca.SX.sym("friction")
+        xdot, y = _rhs(self.params, x, u, kappa, friction)
+        return ca.Function("double_track_rhs", [x, u, kappa, friction], [xdot, y],
+                           ["x", "u", "kappa", "friction"], ["xdot", "y"])
 
     def _build_tick(self, substeps: int) -> ca.Function:
         x0 = ca.SX.sym("x", N_STATES)
         u = ca.SX.sym("u", N_INPUTS)
         kappa = ca.SX.sym("kappa")
         dt = ca.SX.sym("dt")
+        friction = ca.SX.sym("friction")
         f = self.rhs_function
         h = dt / substeps
         x = x0
         for _ in range(substeps):
-            k1 = f(x, u, kappa)[0]
-            k2 = f(x + h / 2 * k1, u, kappa)[0]
-            k3 = f(x + h / 2 * k2, u, kappa)[0]
-            k4 = f(x + h * k3, u, kappa)[0]
+            k1 = f(x, u, kappa, friction)[0]
+            k2 = f(x + h / 2 * k1, u, kappa, friction)[0]
+            k3 = f(x + h / 2 * k2, u, kappa, friction)[0]
+            k4 = f(x + h * k3, u, kappa, friction)[0]
             x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
             # a brake can stop a wheel, never spin it backwards
             x = ca.vertcat(x[:7], ca.fmax(x[7:11], 0.0), x[11:])
-        y = f(x, u, kappa)[1]
-        return ca.Function(f"double_track_tick_{substeps}", [x0, u, kappa, dt], [x, y],
-                           ["x", "u", "kappa", "dt"], ["x_next", "y"]).expand()
+        y = f(x, u, kappa, friction)[1]
+        return ca.Function(f"double_track_tick_{substeps}", [x0, u, kappa, dt, friction],
+                           [x, y], ["x", "u", "kappa", "dt", "friction"],
+                           ["x_next", "y"]).expand()
 
     @cached_property
     def _tick_functions(self) -> dict[int, ca.Function]:
@@ -273,7 +280,8 @@ class PlantModel:
     @cached_property
     def _io(self) -> dict[str, np.ndarray]:
         return {"x": np.zeros(N_STATES), "u": np.zeros(N_INPUTS), "kappa": np.zeros(1),
-                "dt": np.zeros(1), "x_next": np.zeros(N_STATES), "y": np.zeros(N_OUTPUTS)}
+                "dt": np.zeros(1), "friction": np.ones(1), "x_next": np.zeros(N_STATES),
+                "y": np.zeros(N_OUTPUTS)}
 
     @cached_property
     def _evaluators(self) -> dict[int, object]:
@@ -289,7 +297,7 @@ class PlantModel:
                 fn = compiled_function(fn) or fn
             buffer, evaluate = fn.buffer()
             io = self._io
-            for i, name in enumerate(("x", "u", "kappa", "dt")):
+            for i, name in enumerate(("x", "u", "kappa", "dt", "friction")):
                 buffer.set_arg(i, memoryview(io[name]))
             buffer.set_res(0, memoryview(io["x_next"]))
             buffer.set_res(1, memoryview(io["y"]))
@@ -302,24 +310,74 @@ class PlantModel:
         for n in ([self.fixed_substeps] if self.fixed_substeps else SUBSTEP_CHOICES):
             self._evaluator(n)  # compiles (or loads from the disk cache) where it can
 
-    def tick(self, x: np.ndarray, u: np.ndarray, kappa: float, dt_s: float
-             ) -> tuple[np.ndarray, np.ndarray]:
-        """One tick of ``dt_s`` seconds under the held input ``u``; returns new arrays."""
+    def tick(self, x: np.ndarray, u: np.ndarray, kappa: float, dt_s: float,
+             friction: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """One tick of ``dt_s`` seconds under the held input ``u``; returns new arrays.
+        ``friction`` scales every tyre's peak friction (1.0: Table 2)."""
         io = self._io
         io["x"][:] = x
         io["u"][:] = u
         io["kappa"][0] = kappa
         io["dt"][0] = dt_s
+        io["friction"][0] = friction
         self._evaluator(self.substeps_for(float(x[IDX["vx"]]), dt_s))()
         return io["x_next"].copy(), io["y"].copy()
 
-    def outputs(self, x: np.ndarray, u: np.ndarray, kappa: float) -> np.ndarray:
-        return np.asarray(self.rhs_function(x, u, kappa)[1]).ravel()
+    def outputs(self, x: np.ndarray, u: np.ndarray, kappa: float, friction: float = 1.0
+                ) -> np.ndarray:
+        return np.asarray(self.rhs_function(x, u, kappa, friction)[1]).ravel()
 
 
-def initial_state(speed_mps: float, params: VehicleParams = VehicleParams()) -> np.ndarray:
-    """On the centre line, heading along the road, wheels rolling freely at ``speed_mps``."""
+def initial_state(speed_mps: float, params: VehicleParams = VehicleParams(),
+                  kappa_per_m: float = 0.0, friction: float = 1.0) -> np.ndarray:
+    """On the centre line, heading along the road, wheels rolling freely at ``speed_mps``
+    (EQUATIONS.md section 5).
+
+    On a road that is already curved at s = 0 (``kappa_per_m`` != 0) the car is in steady
+    cornering there, as a car that has been following that road is: yaw rate r = kappa v, the
+    lateral force and yaw moment balanced (``vy_dot = r_dot = 0``), slip angles relaxed (42),
+    wheels rolling freely, and its velocity along the road (e_dot = 0, so dpsi = -body slip).
+    On a straight start (the paper's four scenarios) this is the plain state above, unchanged.
+    Raises ``ValueError`` when no steady state exists (the curve is too sharp for that speed
+    and friction)."""
     x = np.zeros(N_STATES)
     x[IDX["vx"]] = speed_mps
     x[7:11] = speed_mps / params.wheel_radius_m
-    return x
+    if kappa_per_m == 0.0:
+        return x
+    return _steady_cornering(speed_mps, params, kappa_per_m, friction)
+
+
+def _steady_cornering(speed_mps: float, params: VehicleParams, kappa_per_m: float,
+                      friction: float) -> np.ndarray:
+    """Newton's method on (body slip, r, delta, alpha_1..4) for the balance of (42), (60)-(62)
+    and (65) with dpsi_dot = 0."""
+    unknowns = ca.SX.sym("z", 7)
+    beta, r, delta = unknowns[0], unknowns[1], unknowns[2]
+    alpha = [unknowns[3 + i] for i in range(4)]
+    vx, vy = speed_mps * ca.cos(beta), speed_mps * ca.sin(beta)
+    wheel_delta = [delta, delta, 0.0, 0.0]
+    omega = []
+    for i in range(4):
+        lx, ly = params.lx_m[i], params.ly_m[i]
+        vxi = (vx - r * ly) * ca.cos(wheel_delta[i]) + (vy + r * lx) * ca.sin(wheel_delta[i])
+        omega.append(vxi / params.wheel_radius_m)  # free rolling: slip ratio 0
+    x = ca.vertcat(0.0, 0.0, -beta, vx, vy, r, delta, *omega, *alpha)
+    xdot, _ = _rhs(params, x, ca.DM.zeros(N_INPUTS), kappa_per_m, friction)
+    residual = ca.vertcat(xdot[IDX["vy"]], xdot[IDX["r"]], xdot[IDX["dpsi"]],
+                          *[xdot[IDX[f"alpha_{i + 1}"]] for i in range(4)])
+    solver = ca.rootfinder("steady_cornering", "newton",
+                           ca.Function("residual", [unknowns], [residual]),
+                           {"error_on_fail": False, "max_iter": 100, "abstol": 1e-12})
+    guess = np.array([0.0, kappa_per_m * speed_mps, kappa_per_m * params.wheelbase_m,
+                      0.0, 0.0, 0.0, 0.0])
+    solution = np.asarray(solver(guess)).ravel()
+    state_fn = ca.Function("state", [unknowns], [x])
+    state = np.asarray(state_fn(solution)).ravel()
+    check = np.asarray(ca.Function("r", [unknowns], [residual])(solution)).ravel()
+    if not (np.all(np.isfinite(state)) and np.max(np.abs(check)) < 1e-6
+            and abs(solution[0]) < 0.3 and max(abs(a) for a in solution[3:]) < 0.3):
+        raise ValueError(f"no steady cornering at {speed_mps:.2f} m/s on curvature "
+                         f"{kappa_per_m:g} 1/m with friction {friction:g}: the curve is too "
+                         "sharp for that speed")
+    return state

@@ -15,6 +15,9 @@ A scenario is a built-in name (``straight``, ``left``, ``right``, ``moving``) or
     edge_m = 1.3                   # at t = 0
     speed_mps = 1.0                # the edge moves toward negative e (the moose walks away)
 
+and optionally ``friction = 0.7`` (default 1.0): scales the peak friction of every tyre of the
+plant (a wet road). On a road already curved at s = 0 the car starts in steady cornering.
+
 Every bad key or value of a file is reported by name, all at once, in one ``ScenarioError``.
 """
 
@@ -71,6 +74,8 @@ class Scenario:
     """The moose, or None for an empty road."""
     stop_speed_mps: float = 1.0
     """The run also ends once the car is slower than this (nearly stopped)."""
+    friction: float = 1.0
+    """Scale of every tyre's peak friction mux, muy in the plant (1.0: Table 2's dry road)."""
     _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -117,7 +122,9 @@ SCENARIO_DESCRIPTIONS = {
 
 MAX_DISTANCE_M = 335.0
 _TOP_KEYS = {"name", "initial_speed_kmh", "road_half_width_m", "end_s_m", "curvature", "obstacle",
-             "stop_speed_mps"}
+             "stop_speed_mps", "friction"}
+MIN_FRICTION, MAX_FRICTION = 0.05, 2.0
+"""The range of ``friction``: from ice to a racing tyre on dry asphalt."""
 _CURVATURE_KEYS = {"from_s_m", "kappa_per_m"}
 _OBSTACLE_KEYS = {"from_s_m", "to_s_m", "edge_m", "speed_mps"}
 
@@ -151,6 +158,8 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
                     high=MAX_DISTANCE_M, low_open=True)
     stop_speed = _number(errors, f"{source}: stop_speed_mps", data.get("stop_speed_mps", 1.0),
                          low=0.0, high=20.0, low_open=True)
+    friction = _number(errors, f"{source}: friction", data.get("friction", 1.0),
+                       low=MIN_FRICTION, high=MAX_FRICTION)
 
     segments: list[CurvatureSegment] = []
     raw_curvature = data.get("curvature", [{"from_s_m": 0.0, "kappa_per_m": 0.0}])
@@ -210,7 +219,7 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
         raise ScenarioError("invalid scenario:\n  " + "\n  ".join(errors))
     return Scenario(name=name, initial_speed_kmh=speed, road_half_width_m=half_width,
                     end_s_m=end_s, curvature=tuple(segments), obstacle=obstacle,
-                    stop_speed_mps=stop_speed)
+                    stop_speed_mps=stop_speed, friction=friction)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -232,3 +241,31 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"scenario file {key!r} cannot be read: {exc}") from exc
     return scenario_from_dict(data, source=key)
+
+
+def scenario_to_toml(scenario: Scenario, header: str = "") -> str:
+    """The scenario as a TOML file that ``load_scenario`` reads back to an equal ``Scenario``
+    (floats written with ``repr``: they round-trip exactly). ``header`` lines become comments."""
+    def number(value: float) -> str:
+        return repr(float(value))
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    lines += [f"name = {_toml_string(scenario.name)}",
+              f"initial_speed_kmh = {number(scenario.initial_speed_kmh)}",
+              f"road_half_width_m = {number(scenario.road_half_width_m)}",
+              f"end_s_m = {number(scenario.end_s_m)}",
+              f"stop_speed_mps = {number(scenario.stop_speed_mps)}",
+              f"friction = {number(scenario.friction)}"]
+    for segment in scenario.curvature:
+        lines += ["", "[[curvature]]", f"from_s_m = {number(segment.from_s_m)}",
+                  f"kappa_per_m = {number(segment.kappa_per_m)}"]
+    if scenario.obstacle is not None:
+        o = scenario.obstacle
+        lines += ["", "[obstacle]", f"from_s_m = {number(o.from_s_m)}",
+                  f"to_s_m = {number(o.to_s_m)}", f"edge_m = {number(o.edge_m)}",
+                  f"speed_mps = {number(o.speed_mps)}"]
+    return "\n".join(lines) + "\n"
+
+
+def _toml_string(text: str) -> str:
+    escaped = text.replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{escaped}"'

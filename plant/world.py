@@ -14,7 +14,7 @@ import numpy as np
 
 from .judge import Judge
 from .model import IDX, N_INPUTS, OUT, PlantModel, initial_state
-from .scenario import Scenario
+from .scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
 
@@ -70,9 +70,14 @@ class World:
         self.tick_ns = tick_ns
         self.dt_s = tick_ns * 1e-9
         self.tick = 0
-        self.x = initial_state(scenario.initial_speed_mps, self.model.params)
+        self.friction = scenario.friction
+        try:
+            self.x = initial_state(scenario.initial_speed_mps, self.model.params,
+                                   scenario.kappa_at(0.0), self.friction)
+        except ValueError as exc:
+            raise ScenarioError(f"scenario {scenario.name!r}: {exc}") from exc
         self.u = np.zeros(N_INPUTS)
-        self.y = self.model.outputs(self.x, self.u, scenario.kappa_at(0.0))
+        self.y = self.model.outputs(self.x, self.u, scenario.kappa_at(0.0), self.friction)
         self.judge = Judge(scenario)
         self.judge.observe(0.0, self.x[IDX["s"]], self.x[IDX["e"]], self.x[IDX["vx"]],
                            self.x[IDX["vy"]])
@@ -115,7 +120,8 @@ class World:
     def advance(self) -> None:
         """Integrate one tick under the held command and judge the new state."""
         s = float(self.x[IDX["s"]])
-        self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s)
+        self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s,
+                                         self.friction)
         self.tick += 1
         self._sample = None
         if not math.isfinite(sum(self.x.tolist())):  # NaN and inf propagate through the sum

@@ -1,0 +1,180 @@
+"""One case, one run, one result row (docs/campaign.md). A run that raises is a row with its
+error, never an exception: a sweep never loses a run and never stops on one.
+
+In-process runs reuse one planner per worker process and planner setting (building the NLP
+costs a few hundred milliseconds; a solve keeps no state between plans other than what the
+controller passes in, so a reused planner gives the same plans bit for bit).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from collections import OrderedDict
+from pathlib import Path
+
+from .spec import LUMPED_FRICTION, Case
+
+log = logging.getLogger(__name__)
+
+BUS_RUN_TIMEOUT_S = 600.0
+"""A bus run that has not finished by then is stopped and reported as an error."""
+RUNAWAY_PAST_EDGE_M = 2.0
+"""A run that goes further than this past the road edge has run away."""
+GRAVITY_MPS2 = 9.81
+
+_PLANNERS: OrderedDict = OrderedDict()
+_PLANNER_CACHE_SIZE = 4
+
+
+def _planner(settings):
+    """This process's planner for ``settings`` (built once, kept for the next runs)."""
+    from ecu.planner import MotionPlanner
+    key = (settings.planner, settings.solver)
+    planner = _PLANNERS.get(key)
+    if planner is None:
+        planner = MotionPlanner(settings.planner, settings.solver)
+        _PLANNERS[key] = planner
+        while len(_PLANNERS) > _PLANNER_CACHE_SIZE:
+            _PLANNERS.popitem(last=False)
+    else:
+        _PLANNERS.move_to_end(key)
+    return planner
+
+
+def _settings(case: Case):
+    from dataclasses import replace
+    from ecu.controller import ControllerSettings
+    from ecu.planner import SolverSettings
+    from ecu.variants import controller_settings
+    base = replace(ControllerSettings(), solver=SolverSettings(backend=case.planner_backend))
+    return controller_settings(case.controller, case.mu_hat, base)
+
+
+def scenario_of(case: Case):
+    from plant.scenario import scenario_from_dict
+    return scenario_from_dict(tomllib.loads(case.scenario_toml), source=f"case {case.index}")
+
+
+def physics(case: Case) -> dict:
+    """What physics allows in this case (point mass at the tyres' lumped friction mu = 1.19
+    times the friction): braking alone stops in v^2 / (2 mu g); swerving past needs
+    0.5 mu g (d / v)^2 >= edge. ``swerve_margin`` is the ratio of the two sides."""
+    values = case.values
+    mu = LUMPED_FRICTION * values["friction"]
+    speed = values["initial_speed_kmh"] / 3.6
+    distance = values.get("obstacle.from_s_m")
+    edge = values.get("obstacle.edge_m")
+    if distance is None or edge is None:
+        return {"braking_suffices": None, "swerve_margin": None}
+    stopping = speed**2 / (2 * mu * GRAVITY_MPS2)
+    reach = 0.5 * mu * GRAVITY_MPS2 * (distance / speed) ** 2
+    return {"braking_suffices": bool(stopping <= distance),
+            "swerve_margin": float(reach / edge) if edge > 0 else math.inf}
+
+
+def run_case(case: Case) -> dict:
+    """Run ``case`` and return its result row (``results.ROW_FIELDS``)."""
+    started = time.perf_counter()
+    try:
+        if case.mode == "in-process":
+            summary = _run_in_process(case)
+        elif case.mode == "bus":
+            summary = _run_on_bus(case)
+        else:
+            raise ValueError(f"mode {case.mode!r}: expected in-process or bus")
+        row = outcome(case, summary)
+    except Exception as exc:  # noqa: BLE001 - every failure becomes the row's error
+        log.warning("run %d (%s) failed: %s", case.index, case.run_key, exc, exc_info=True)
+        row = outcome(case, None, error=f"{type(exc).__name__}: {exc}")
+    row["wall_time_s"] = time.perf_counter() - started
+    return row
+
+
+def _run_in_process(case: Case) -> dict:
+    from ecu.controller import Controller
+    from ..closed_loop import run_closed_loop
+    settings = _settings(case)
+    controller = Controller(settings, planner=_planner(settings))
+    result = run_closed_loop(scenario_of(case), settings, controller=controller,
+                             keep_trace=False)
+    return result.summary
+
+
+def _run_on_bus(case: Case) -> dict:
+    """``moose-hil run`` in lockstep, ECU and plant as two processes on a bus of their own: a
+    private network namespace per run (udp_multicast on its ``lo``), so parallel runs never
+    hear each other."""
+    from ..netns import can_unshare, private_netns_command
+    if not can_unshare():
+        raise RuntimeError("bus mode needs a private network namespace per run (root and "
+                           "unshare): run the sweep as root, or use mode = \"in-process\"")
+    with tempfile.TemporaryDirectory(prefix="moose-hil-sweep-run-") as tmp:
+        scenario_file = Path(tmp) / "scenario.toml"
+        scenario_file.write_text(case.scenario_toml)
+        summary_file = Path(tmp) / "summary.json"
+        argv = [sys.executable, "-m", "bus_tools.cli", "run", "--scenario", str(scenario_file),
+                "--mode", "lockstep", "--interface", "udp_multicast",
+                "--controller", case.controller, "--mu-hat", repr(case.mu_hat),
+                "--planner-backend", case.planner_backend, "--summary", str(summary_file)]
+        if case.faults:
+            argv += ["--faults", f"{case.faults},seed={case.seed}"]
+        env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
+        proc = subprocess.run(private_netns_command(argv), capture_output=True, text=True,
+                              timeout=BUS_RUN_TIMEOUT_S, env=env)
+        if not summary_file.exists():
+            raise RuntimeError(f"the bus run wrote no summary (exit {proc.returncode}): "
+                               f"{proc.stderr.strip()[-400:]}")
+        summary = json.loads(summary_file.read_text())
+        if proc.returncode != 0:
+            summary["end_reason"] = f"{summary.get('end_reason')} (exit {proc.returncode})"
+        return summary
+
+
+def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
+    """The row of ``case`` from a run summary (or from its error)."""
+    row = {key: case.values.get(key) for key in case.values}
+    row.update({"controller": case.controller, "seed": case.seed, "mode": case.mode,
+                "run_index": case.index, "run_key": case.run_key, "base": case.base,
+                "mu_hat": case.mu_hat, "search_cell": case.search_cell,
+                "search_step": case.search_step, **physics(case)})
+    if summary is None:
+        row.update({"v_at_obstacle_kmh": None, "reached_obstacle": None,
+                    "min_obstacle_clearance_m": None, "max_abs_e_m": None, "collision": None,
+                    "off_road": None, "final_speed_kmh": None, "max_past_road_edge_m": None,
+                    "end_reason": None, "plans_count": None, "plans_failed": None,
+                    "plans_missed": None, "runaway": None, "safe": False, "error": error})
+        return row
+    plans = summary.get("plans", {})
+    reached = summary.get("reached_obstacle")
+    if reached is None:  # an older summary: the speed alone tells
+        reached = summary.get("v_at_obstacle_kmh") is not None
+    past_edge = max(0.0, float(summary["max_abs_e_m"]) - case.values["road_half_width_m"])
+    end_reason = str(summary.get("end_reason", ""))
+    stopped_or_ended = ("stopped" in end_reason or "end_s" in end_reason
+                        or "until_s" in end_reason)
+    row.update({
+        "v_at_obstacle_kmh": summary.get("v_at_obstacle_kmh") if reached else None,
+        "reached_obstacle": bool(reached),
+        "min_obstacle_clearance_m": float(summary["min_obstacle_clearance_m"]),
+        "max_abs_e_m": float(summary["max_abs_e_m"]),
+        "collision": bool(summary["collision"]),
+        "off_road": bool(summary["off_road"]),
+        "final_speed_kmh": float(summary["final_speed_kmh"]),
+        "max_past_road_edge_m": past_edge,
+        "end_reason": end_reason,
+        "plans_count": int(plans.get("count", 0)),
+        "plans_failed": int(plans.get("failed", 0)),
+        "plans_missed": int(plans.get("missed", 0)),
+        "runaway": bool(past_edge > RUNAWAY_PAST_EDGE_M or not stopped_or_ended),
+        "safe": not summary["collision"] and not summary["off_road"],
+        "error": error,
+    })
+    return row
