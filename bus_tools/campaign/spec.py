@@ -252,7 +252,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
             axis = raw_search.get("axis")
             if axis is not None and axis not in AXES:
                 errors.append(f"{where}.axis: unknown axis {axis!r} (expected one of: {allowed})")
-            elif axis in axes:
+            elif axis in raw_axes:
                 errors.append(f"{where}.axis: {axis!r} is also swept under [axes]: search it or "
                               "sweep it, not both")
             numbers = {}

@@ -1,0 +1,461 @@
+"""The campaign: moose-hil sweep (docs/campaign.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from bus_tools.campaign.engine import _Bisection
+from bus_tools.campaign.results import OUTCOME_FIELDS, SCHEMA
+from bus_tools.campaign.spec import (AXES, PAPER_MU_HAT_RATIO, LUMPED_FRICTION, SweepSpecError,
+                                     grid_cases, make_case, parse_spec)
+from plant.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario, scenario_from_dict
+
+REPO = Path(__file__).resolve().parents[1]
+PYTHON = sys.executable
+DASK = str(Path(sys.executable).with_name("dask"))
+
+
+def _cli(*args, timeout=600, check=True, **kwargs):
+    proc = subprocess.run([PYTHON, "-m", "bus_tools.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, **kwargs)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"exit {proc.returncode}: {proc.stderr[-3000:]}")
+    return proc
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def _outcomes(out_dir: Path) -> list[dict]:
+    rows = pq.read_table(out_dir / "results.parquet").to_pylist()
+    return [{k: r[k] for k in ("run_key", "controller", *AXES, *OUTCOME_FIELDS)} for r in rows]
+
+
+# -- the spec ---------------------------------------------------------------------------------
+def test_spec_names_every_bad_key_and_value_at_once():
+    with pytest.raises(SweepSpecError) as info:
+        parse_spec({"nme": "x", "base": "straight",
+                    "axes": {"speed": [1.0], "initial_speed_kmh": {"from": 50, "to": 40,
+                                                                     "step": 10},
+                             "friction": ["wet"]},
+                    "search": {"axis": "friction", "low": 1.0, "high": 0.5,
+                               "resolution": 0.1},
+                    "run": {"controller": ["paper", "mpc"], "mode": "remote", "speed": 1}},
+                   source="s.toml")
+    text = str(info.value)
+    for fragment in ("unknown key 'nme'", "unknown axis 'speed'", "initial_speed_kmh.to",
+                     "axes.friction: expected numbers", "search.axis: 'friction' is also swept",
+                     "unknown ['mpc']", "run.mode", "run: unknown key 'speed'"):
+        assert fragment in text, fragment
+    for axis in AXES:  # the allowed axes are listed
+        assert axis in text
+
+
+def test_an_axis_range_is_inclusive_and_exact():
+    spec = parse_spec({"axes": {"initial_speed_kmh": {"from": 50.0, "to": 130.0, "step": 10.0},
+                                "obstacle.edge_m": {"from": 1.0, "to": 1.3, "step": 0.1}}})
+    assert spec.axes["initial_speed_kmh"] == tuple(float(v) for v in range(50, 131, 10))
+    assert spec.axes["obstacle.edge_m"] == (1.0, 1.1, 1.2, 1.3)
+    assert len(grid_cases(spec)) == 9 * 4
+
+
+def test_cases_apply_the_axes_to_the_base():
+    spec = parse_spec({"base": "left", "axes": {"obstacle.from_s_m": [15.0],
+                                                "curvature_per_m": [-0.005],
+                                                "friction": [0.7]},
+                       "run": {"controller": ["paper", "aeb"]}})
+    cases = grid_cases(spec)
+    assert [c.controller for c in cases] == ["paper", "aeb"]
+    scenario = scenario_from_dict(tomllib.loads(cases[0].scenario_toml))
+    assert scenario.obstacle.from_s_m == 15.0 and scenario.obstacle.to_s_m == 17.0  # 2 m span
+    assert scenario.obstacle.edge_m == 1.3 and scenario.initial_speed_kmh == 90.0
+    assert [(c.from_s_m, c.kappa_per_m) for c in scenario.curvature] == [(0.0, -0.005)]
+    assert scenario.friction == 0.7
+    assert cases[0].values["road_half_width_m"] == 2.5  # not swept: the base's
+    # the ECU estimates the friction as the paper does on the dry road: 90 % of it
+    assert cases[0].mu_hat == pytest.approx(1.07 * 0.7, rel=1e-12)
+    assert cases[0].values["ecu.mu_hat_ratio"] == PAPER_MU_HAT_RATIO
+
+
+def test_mu_hat_is_the_paper_on_the_dry_road_and_follows_the_ratio():
+    dry = grid_cases(parse_spec({}))[0]
+    assert dry.mu_hat == 1.07  # exactly: the paper's controller unchanged
+    ratio = grid_cases(parse_spec({"axes": {"ecu.mu_hat_ratio": [0.8], "friction": [0.5]}}))[0]
+    assert ratio.mu_hat == pytest.approx(0.8 * LUMPED_FRICTION * 0.5)
+    assert LUMPED_FRICTION == pytest.approx(1.07 / 0.9)  # about 1.19
+
+
+def test_a_run_key_does_not_depend_on_the_other_values():
+    small = grid_cases(parse_spec({"axes": {"initial_speed_kmh": [60.0, 80.0]}}))
+    large = grid_cases(parse_spec({"axes": {"initial_speed_kmh": [50.0, 60.0, 70.0, 80.0]}}))
+    assert {c.run_key for c in small} <= {c.run_key for c in large}
+    assert len({c.run_key for c in large}) == 4
+
+
+def test_invalid_combinations_are_named(tmp_path):
+    with pytest.raises(SweepSpecError, match=r"'obstacle.edge_m': 2.6.*edge_m"):
+        parse_spec({"axes": {"obstacle.edge_m": [1.3, 2.6]}})
+    empty_road = _write(tmp_path / "empty.toml", 'name = "empty"\n')
+    with pytest.raises(SweepSpecError, match="has no obstacle"):
+        parse_spec({"base": str(empty_road), "axes": {"obstacle.edge_m": [1.0]}})
+
+
+def test_the_scenario_friction_key_is_validated():
+    with pytest.raises(ScenarioError, match="friction: expected >= 0.05, got 0.0"):
+        scenario_from_dict({"friction": 0.0})
+    with pytest.raises(ScenarioError, match="friction: expected a finite number"):
+        scenario_from_dict({"friction": "wet"})
+    assert scenario_from_dict({"friction": 0.4}).friction == 0.4
+
+
+# -- the search -------------------------------------------------------------------------------
+def _bisect(safe, low=30.0, high=160.0, resolution=1.0):
+    b = _Bisection(0, {}, "paper", low, high, resolution)
+    queue = b.first_probes()
+    while queue:
+        value = queue.pop(0)
+        queue += b.record(value, safe(value))
+    return b
+
+
+def test_the_bisection_finds_the_highest_safe_value_to_resolution():
+    b = _bisect(lambda v: v <= 73.4)
+    assert b.critical == 73.0
+    assert all(v == 73.0 or v >= 74.0 or v <= 73.0 for v in b.probed)
+    assert 74.0 in b.probed and not b.probed[74.0]
+    assert len(b.probed) <= 2 + math.ceil(math.log2(130))
+    assert _bisect(lambda v: False).critical is None  # unsafe even at low
+    assert _bisect(lambda v: True).critical == 160.0  # safe at high
+
+
+# -- the baseline and the plant's friction ----------------------------------------------------
+@pytest.mark.slow
+def test_aeb_brakes_straight_and_never_steers():
+    from bus_tools.closed_loop import run_closed_loop
+    from ecu.variants import controller_settings
+    slow = run_closed_loop(replace(BUILTIN_SCENARIOS["straight"], initial_speed_kmh=60.0),
+                           controller_settings("aeb"))
+    columns = slow.trace.columns()
+    assert np.all(columns["steer_rate"] == 0.0) and np.max(np.abs(columns["e"])) < 1e-6
+    assert not slow.summary["reached_obstacle"] and not slow.summary["collision"]
+    assert slow.summary["plans"]["count"] == 0
+    assert np.all(columns["T_1"][5:] < -500.0)  # braking from detection
+    fast = run_closed_loop(BUILTIN_SCENARIOS["straight"], controller_settings("aeb"))
+    assert fast.summary["collision"] and fast.summary["v_at_obstacle_kmh"] > 40.0
+
+
+@pytest.mark.slow
+def test_a_lower_friction_brakes_less():
+    from plant.world import World
+    stops = {}
+    for friction in (1.0, 0.5):
+        world = World(replace(BUILTIN_SCENARIOS["straight"], obstacle=None, friction=friction))
+        for _ in range(1000):  # 1 s of a braking that locks no wheel on either road
+            world.apply(0.0, [-700.0 * friction] * 4)
+            world.advance()
+        stops[friction] = 25.0 - world.sample().vx
+    assert stops[0.5] == pytest.approx(stops[1.0] / 2, rel=0.1)
+    world = World(replace(BUILTIN_SCENARIOS["straight"], obstacle=None, friction=0.3))
+    for _ in range(1000):  # a torque the dry road takes locks the wheels on ice
+        world.apply(0.0, [-2000.0] * 4)
+        world.advance()
+    assert max(world.sample().omega) == 0.0
+
+
+@pytest.mark.slow
+def test_on_a_curve_from_the_start_the_car_starts_in_steady_cornering():
+    from plant.world import World
+    curve = scenario_from_dict({"curvature": [{"from_s_m": 0.0, "kappa_per_m": 0.005}]})
+    world = World(curve)
+    start = world.sample()
+    assert start.r == pytest.approx(0.005 * 25.0, rel=1e-3) and start.delta > 0
+    for _ in range(1000):  # 1 s, no command: the car follows the curve by itself
+        world.advance()
+    assert abs(world.sample().e) < 0.05
+    straight = World(BUILTIN_SCENARIOS["straight"]).sample()
+    assert straight.r == 0.0 and straight.delta == 0.0 and straight.vy == 0.0
+    with pytest.raises(ScenarioError, match="too sharp"):
+        World(scenario_from_dict({"curvature": [{"from_s_m": 0.0, "kappa_per_m": 0.15}]}))
+
+
+# -- the command, end to end ------------------------------------------------------------------
+GRID = """
+name = "t"
+base = "straight"
+seed = 3
+[axes]
+initial_speed_kmh = [60.0, 90.0]
+"obstacle.edge_m" = [1.6]
+[run]
+controller = ["paper", "aeb"]
+"""
+
+
+@pytest.fixture(scope="module")
+def grid_two_workers(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    spec = _write(root / "grid.toml", GRID)
+    proc = _cli("sweep", str(spec), "--out", str(root / "two"), "--workers", "2", cwd=root)
+    return root, spec, proc
+
+
+@pytest.mark.slow
+def test_a_sweep_writes_the_contract(grid_two_workers):
+    root, spec, proc = grid_two_workers
+    out = root / "two"
+    table = pq.read_table(out / "results.parquet")
+    assert table.schema.names == SCHEMA.names
+    rows = table.to_pylist()
+    assert len(rows) == 4 and [r["run_index"] for r in rows] == [0, 1, 2, 3]
+    assert {(r["initial_speed_kmh"], r["controller"]) for r in rows} == \
+        {(60.0, "paper"), (60.0, "aeb"), (90.0, "paper"), (90.0, "aeb")}
+    for r in rows:
+        assert r["obstacle.edge_m"] == 1.6 and r["obstacle.from_s_m"] == 20.0
+        assert r["road_half_width_m"] == 2.5 and r["seed"] == 3 and r["error"] is None
+        assert r["safe"] == (not r["collision"] and not r["off_road"])
+        assert (r["v_at_obstacle_kmh"] is None) == (not r["reached_obstacle"])
+    aeb90 = next(r for r in rows if r["controller"] == "aeb" and r["initial_speed_kmh"] == 90)
+    assert aeb90["collision"] and aeb90["plans_count"] == 0
+    aeb60 = next(r for r in rows if r["controller"] == "aeb" and r["initial_speed_kmh"] == 60)
+    assert aeb60["safe"] and not aeb60["reached_obstacle"]
+    summary = json.loads((out / "summary.json").read_text())
+    for controller in ("paper", "aeb"):
+        mine = [r for r in rows if r["controller"] == controller]
+        counts = summary["counts"][controller]
+        assert counts["runs"] == 2 and counts["safe"] == sum(r["safe"] for r in mine)
+        assert counts["unsafe"] == sum(not r["safe"] for r in mine)
+    assert summary["spec"]["axes"]["initial_speed_kmh"] == [60.0, 90.0]
+    assert "distributed" in summary["versions"]
+    assert (out / "envelope.png").stat().st_size > 10_000
+    unsafe = [r for r in rows if not r["safe"]]
+    failures = sorted((out / "failures").glob("*.toml"))
+    assert len(failures) == len(unsafe) >= 1
+    replay = (out / "failures" / "replay.sh").read_text()
+    for path in failures:
+        scenario = load_scenario(path)  # every failure is a valid scenario file
+        assert scenario.obstacle.edge_m == 1.6
+        assert f"--scenario {path}" in replay
+    assert "--rrd" in replay and "--controller aeb" in replay
+    assert "safe" in proc.stdout and "envelope.png" in proc.stdout
+
+
+@pytest.mark.slow
+def test_one_worker_gives_the_same_outcomes_bit_for_bit(grid_two_workers):
+    root, spec, _ = grid_two_workers
+    _cli("sweep", str(spec), "--out", str(root / "one"), "--workers", "1", "-q", cwd=root)
+    assert _outcomes(root / "one") == _outcomes(root / "two")
+
+
+@pytest.mark.slow
+def test_an_existing_output_is_not_overwritten(grid_two_workers):
+    root, spec, _ = grid_two_workers
+    proc = _cli("sweep", str(spec), "--out", str(root / "two"), check=False, cwd=root)
+    assert proc.returncode == 1 and "already holds sweep results" in proc.stderr
+    assert "--resume" in proc.stderr
+
+
+@pytest.mark.slow
+def test_a_failing_run_is_a_row_not_the_end_of_the_sweep(tmp_path):
+    spec = _write(tmp_path / "s.toml", """
+base = "straight"
+[axes]
+initial_speed_kmh = [50.0]
+curvature_per_m = [0.0, 0.15]
+[run]
+controller = ["aeb"]
+""")
+    _cli("sweep", str(spec), "--out", str(tmp_path / "o"), "--workers", "1", "-q")
+    rows = pq.read_table(tmp_path / "o" / "results.parquet").to_pylist()
+    good, bad = rows
+    assert good["error"] is None and bad["error"].startswith("ScenarioError") and \
+        "too sharp" in bad["error"]
+    assert good["safe"] and not bad["safe"]
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["counts"]["aeb"]["errors"] == 1
+    assert len(list((tmp_path / "o" / "failures").glob("*.toml"))) == 1
+
+
+AEB_GRID = """
+name = "aeb"
+base = "straight"
+[axes]
+initial_speed_kmh = {from = 50.0, to = 85.0, step = 5.0}
+"obstacle.from_s_m" = [18.0, 22.0]
+[run]
+controller = ["aeb"]
+"""
+
+
+@pytest.fixture(scope="module")
+def aeb_reference(tmp_path_factory):
+    root = tmp_path_factory.mktemp("aeb")
+    spec = _write(root / "aeb.toml", AEB_GRID)
+    _cli("sweep", str(spec), "--out", str(root / "reference"), "--workers", "2", "-q")
+    return root, spec
+
+
+@pytest.mark.slow
+def test_resume_after_a_kill_gives_the_uninterrupted_results(aeb_reference):
+    root, spec = aeb_reference
+    out = root / "killed"
+    proc = subprocess.Popen([PYTHON, "-m", "bus_tools.cli", "sweep", str(spec), "--out",
+                             str(out), "--workers", "1", "--batch-size", "1", "-q"],
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while len(list((out / "parts").glob("part-*.parquet"))) < 3:
+        assert proc.poll() is None and time.monotonic() < deadline, "no batches written"
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "results.parquet").exists()
+    done = sum(pq.read_table(p).num_rows for p in (out / "parts").glob("part-*.parquet"))
+    assert 3 <= done < 16
+    _cli("sweep", str(spec), "--out", str(out), "--workers", "2", "--resume", "-q")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["reused_from_earlier"] == done
+    assert _outcomes(out) == _outcomes(root / "reference")
+    assert not (out / "parts").exists()
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """A real Dask cluster from Dask's own commands, on 127.0.0.1 only: a scheduler and two
+    single-threaded workers without nannies (a killed one stays dead)."""
+    if not Path(DASK).exists():
+        pytest.skip(f"Dask's command line {DASK} is not installed")
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    procs = [subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, env=env)]
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [DASK, "worker", address, "--nthreads", "1", "--no-nanny", "--no-dashboard",
+                 "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                env=env, cwd=REPO))
+        from distributed import Client
+        with Client(address, timeout="60s") as client:
+            client.wait_for_workers(2, timeout=120)
+        yield address, procs
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.mark.slow
+def test_a_dask_cluster_gives_the_same_results_even_when_a_worker_dies(aeb_reference,
+                                                                        dask_cluster):
+    root, spec = aeb_reference
+    address, procs = dask_cluster
+    out = root / "cluster"
+    sweep = subprocess.Popen([PYTHON, "-m", "bus_tools.cli", "sweep", str(spec), "--out",
+                              str(out), "--scheduler", address, "--batch-size", "1", "-q"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while not list((out / "parts").glob("part-*.parquet")):
+        assert sweep.poll() is None and time.monotonic() < deadline, sweep.stderr.read()
+        time.sleep(0.05)
+    procs[1].kill()  # a worker dies mid-sweep: its runs go to the other
+    stdout, stderr = sweep.communicate(timeout=300)
+    assert sweep.returncode == 0, stderr
+    assert procs[1].poll() is not None
+    assert _outcomes(out) == _outcomes(root / "reference")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scheduler"] == address and summary["counts"]["aeb"]["errors"] == 0
+
+
+def test_an_unreachable_scheduler_fails_fast_naming_it(tmp_path):
+    spec = _write(tmp_path / "s.toml", 'base = "straight"\n')
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    started = time.monotonic()
+    proc = _cli("sweep", str(spec), "--out", str(tmp_path / "o"), "--scheduler", address,
+                check=False, timeout=60)
+    assert time.monotonic() - started < 20  # 10 s to connect, plus Python's start
+    assert proc.returncode == 1 and address in proc.stderr and "error:" in proc.stderr
+
+
+@pytest.mark.slow
+def test_the_search_finds_the_boundary_of_braking_alone(tmp_path):
+    spec = _write(tmp_path / "s.toml", """
+name = "search"
+base = "straight"
+[axes]
+"obstacle.from_s_m" = [20.0]
+[search]
+axis = "initial_speed_kmh"
+low = 40.0
+high = 120.0
+resolution = 5.0
+[run]
+controller = ["aeb"]
+""")
+    _cli("sweep", str(spec), "--out", str(tmp_path / "o"), "--workers", "2", "-q")
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    (boundary,) = summary["boundaries"]
+    critical = boundary["critical"]
+    rows = {r["initial_speed_kmh"]: r for r in
+            pq.read_table(tmp_path / "o" / "results.parquet").to_pylist()}
+    assert rows[critical]["safe"] and not rows[critical + 5.0]["safe"]
+    assert all(r["safe"] == (v <= critical) for v, r in rows.items())
+    from bus_tools.campaign.envelope import braking_limit_kmh
+    assert 50.0 <= critical <= braking_limit_kmh(20.0, 1.0)  # the brakes are 85 % of it
+    assert boundary["probes"] == len(rows) <= 2 + 4
+    assert (tmp_path / "o" / "envelope.png").exists()
+
+
+@pytest.mark.slow
+def test_bus_mode_runs_ecu_and_plant_over_a_private_bus_per_run(tmp_path):
+    from bus_tools.netns import can_unshare
+    if not can_unshare():
+        pytest.skip("bus mode needs a private network namespace (root and unshare)")
+    text = """
+base = "straight"
+[axes]
+initial_speed_kmh = [60.0, 90.0]
+[run]
+controller = ["aeb"]
+mode = "MODE"
+"""
+    outcomes = {}
+    for mode in ("bus", "in-process"):
+        spec = _write(tmp_path / f"{mode}.toml", text.replace("MODE", mode))
+        _cli("sweep", str(spec), "--out", str(tmp_path / mode), "--workers", "2", "-q")
+        outcomes[mode] = pq.read_table(tmp_path / mode / "results.parquet").to_pylist()
+    for bus, local in zip(outcomes["bus"], outcomes["in-process"]):
+        assert bus["mode"] == "bus" and bus["error"] is None
+        assert (bus["safe"], bus["collision"], bus["reached_obstacle"]) == \
+            (local["safe"], local["collision"], local["reached_obstacle"])
+        if local["reached_obstacle"]:
+            assert bus["v_at_obstacle_kmh"] == pytest.approx(local["v_at_obstacle_kmh"], abs=0.5)
