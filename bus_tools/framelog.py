@@ -131,7 +131,7 @@ def read_log(path: str | Path) -> Iterator[can.Message]:
             if msg.is_fd and msg.dlc != len(msg.data):
                 msg.dlc = len(msg.data)  # TRC: the reader gives the DLC code
             yield msg
-    except (ValueError, OSError, EOFError) as exc:
+    except Exception as exc:  # noqa: BLE001 - python-can's readers raise many kinds
         raise LogFormatError(f"log file {str(path)!r} cannot be read as "
                              f"{LOG_FORMATS[suffix]}: {exc}") from exc
 

@@ -53,6 +53,8 @@ RX_MESSAGES = ("ECU_COMMAND", "ECU_REFERENCE", "ECU_PLAN_DIAG", "ECU_STATUS")
 PERCEPTION_PERIOD_TICKS = 20
 STATUS_PERIOD_TICKS = 100
 FALLBACK_BRAKE_SHARE = 0.8
+INTEGRATION_MARGIN_NS = 150_000
+"""Real time: a tick takes commands up to its next deadline minus this (time to integrate)."""
 _MUX = (1.1959, 1.1959, 1.2027, 1.2027)
 
 
@@ -95,6 +97,36 @@ class PlantResult:
             return {name: np.zeros(0) for name in PLANT_TRACE_FIELDS}
         array = np.asarray(self.trace_rows, dtype=float)
         return {name: array[:, i] for i, name in enumerate(PLANT_TRACE_FIELDS)}
+
+
+def state_signals(s) -> dict:
+    """The PLANT_STATE signals of a ``VehicleSample`` (what the plant sends each tick)."""
+    return {
+        "tick": s.tick, "s": s.s, "e": s.e, "dpsi": s.dpsi, "vx": s.vx, "vy": s.vy,
+        "r": s.r, "delta": s.delta, "vx_dot": s.vx_dot, "vy_dot": s.vy_dot,
+        "omega_1": s.omega[0], "omega_2": s.omega[1], "omega_3": s.omega[2],
+        "omega_4": s.omega[3], "alpha_1": s.alpha[0], "alpha_2": s.alpha[1],
+        "alpha_3": s.alpha[2], "alpha_4": s.alpha[3], "Fz_1": s.fz[0], "Fz_2": s.fz[1],
+        "Fz_3": s.fz[2], "Fz_4": s.fz[3]}
+
+
+def fallback_torques(world: World) -> list[float]:
+    """The fallback's brake torques now: each wheel FALLBACK_BRAKE_SHARE of mux_i Fz_i Re."""
+    fz = world.sample().fz
+    return [-FALLBACK_BRAKE_SHARE * _MUX[i] * fz[i] * world.model.params.wheel_radius_m
+            for i in range(4)]
+
+
+def apply_command(world: World, command: dict | None, fallback: bool) -> None:
+    """What the plant applies for the coming tick: the fallback, else the latest valid command
+    (zero-order hold), else nothing."""
+    if fallback:
+        world.apply(0.0, fallback_torques(world))
+    elif command is None:
+        world.apply(0.0, (0.0, 0.0, 0.0, 0.0))
+    else:
+        world.apply(command["steer_rate"], (command["brake_torque_1"], command["brake_torque_2"],
+                                            command["brake_torque_3"], command["brake_torque_4"]))
 
 
 def _percentile(values, q: float) -> float:
@@ -165,13 +197,7 @@ class PlantNode:
 
     def _send_state(self) -> None:
         s = self.world.sample()
-        self.nb.send("PLANT_STATE", {
-            "tick": s.tick, "s": s.s, "e": s.e, "dpsi": s.dpsi, "vx": s.vx, "vy": s.vy,
-            "r": s.r, "delta": s.delta, "vx_dot": s.vx_dot, "vy_dot": s.vy_dot,
-            "omega_1": s.omega[0], "omega_2": s.omega[1], "omega_3": s.omega[2],
-            "omega_4": s.omega[3], "alpha_1": s.alpha[0], "alpha_2": s.alpha[1],
-            "alpha_3": s.alpha[2], "alpha_4": s.alpha[3], "Fz_1": s.fz[0], "Fz_2": s.fz[1],
-            "Fz_3": s.fz[2], "Fz_4": s.fz[3]})
+        self.nb.send("PLANT_STATE", state_signals(s))
         self._sent_ns[s.tick] = time.monotonic_ns()
         self._sent_ns.pop(s.tick - 5000, None)
 
@@ -212,19 +238,7 @@ class PlantNode:
                         self.fallback["s_m"], reason)
 
     def _apply_command(self) -> None:
-        world = self.world
-        if self.fallback is not None:
-            fz = world.sample().fz
-            torques = [-FALLBACK_BRAKE_SHARE * _MUX[i] * fz[i] * world.model.params.wheel_radius_m
-                       for i in range(4)]
-            world.apply(0.0, torques)
-            return
-        cmd = self._last_command
-        if cmd is None:
-            world.apply(0.0, (0.0, 0.0, 0.0, 0.0))
-            return
-        world.apply(cmd["steer_rate"], (cmd["brake_torque_1"], cmd["brake_torque_2"],
-                                        cmd["brake_torque_3"], cmd["brake_torque_4"]))
+        apply_command(self.world, self._last_command, self.fallback is not None)
 
     def _record_tick(self) -> None:
         s = self.world.sample()
@@ -327,7 +341,7 @@ class PlantNode:
                 self._send_status("running")
             self._send_state()
             # take what arrived meanwhile, up to the next deadline minus the integration time
-            for decoded in self.nb.recv_until(deadline + tick_ns - 150_000):
+            for decoded in self.nb.recv_until(deadline + tick_ns - INTEGRATION_MARGIN_NS):
                 self._handle(decoded)
                 if self._last_command_tick == k:
                     break
