@@ -265,6 +265,49 @@ def bench_loop(backend: str, repetitions: int) -> dict:
     }
 
 
+def bench_sweep(repetitions: int, quick: bool) -> dict:
+    """Sweep throughput on the paper's neighbourhood (the straight road, the paper's controller,
+    speeds and obstacle distances around 90 km/h and 20 m): runs per second one after another in
+    this process, then on the embedded local cluster with one worker per core; and the
+    in-process closed loop's real-time factor (simulated over wall time)."""
+    import os
+    import tempfile
+    from .campaign.engine import run_sweep
+    from .campaign.runner import run_case
+    from .campaign.spec import grid_cases, parse_spec
+    axes = ({"initial_speed_kmh": [90.0], "obstacle.from_s_m": [18.0, 22.0]} if quick else
+            {"initial_speed_kmh": [80.0, 90.0, 100.0], "obstacle.from_s_m": [18.0, 20.0, 22.0]})
+    spec = parse_spec({"name": "bench", "base": "straight", "axes": axes})
+    cases = grid_cases(spec)
+    run_case(cases[0])  # warm-up: this process's planner is built once, as in a worker
+    sequential, factors, cluster, after_start, starts = [], [], [], [], []
+    workers = os.cpu_count() or 1
+    for _ in range(repetitions):
+        started = time.perf_counter()
+        rows = [run_case(case) for case in cases]
+        sequential.append(len(cases) / (time.perf_counter() - started))
+        factors += [row["sim_time_s"] / row["wall_time_s"] for row in rows
+                    if row.get("sim_time_s")]
+        with tempfile.TemporaryDirectory(prefix="moose-hil-bench-sweep-") as tmp:
+            outcome = run_sweep(spec, Path(tmp) / "out", workers=workers)
+        cluster.append(outcome.summary["runs_per_s"])
+        after_start.append(outcome.summary["runs_per_s_after_start"])
+        starts.append(outcome.summary["cluster_start_s"])
+    seq = statistics.median(sequential)
+    return {
+        "runs": len(cases), "repetitions": repetitions, "workers": workers,
+        "runs_per_s_sequential": seq, "runs_per_s_sequential_worst": min(sequential),
+        "runs_per_s_cluster": statistics.median(cluster),
+        "runs_per_s_cluster_worst": min(cluster),
+        "runs_per_s_cluster_after_start": statistics.median(after_start),
+        "cluster_start_s": statistics.median(starts),
+        "speedup_vs_sequential": statistics.median(after_start) / seq,
+        "speedup_vs_sequential_worst": min(after_start) / seq,
+        "realtime_factor_in_process": statistics.median(factors) if factors else 0.0,
+        "realtime_factor_in_process_worst": min(factors) if factors else 0.0,
+    }
+
+
 def run_bench(args) -> int:
     backend = getattr(args, "backend", None) or "fatrop"
     reps = 1 if args.quick else 3
@@ -273,6 +316,8 @@ def run_bench(args) -> int:
     results["planner"] = bench_planner(backend, reps)
     results["follower"], results["plant"] = bench_follower_and_plant(reps)
     results["loop"] = bench_loop(backend, 1 if args.quick else 3)
+    results["sweep"] = bench_sweep(1 if args.quick else 2, args.quick)
+    results["loop"]["realtime_factor_in_process"] = results["sweep"]["realtime_factor_in_process"]
     results["wall_time_s"] = time.perf_counter() - started
     print(format_bench(results))
     if args.json:
@@ -322,4 +367,18 @@ def format_bench(r: dict) -> str:
             plans = lo.get("plans_realtime_by_scenario", {}).get(name, [])
             lines.append(f"{'  missed plans, ' + name + ' (per run)':38s} "
                          f"{', '.join(f'{m} of {n}' for m, n in zip(missed, plans)):>10s}")
+    sw = r.get("sweep")
+    if sw:
+        lines += [
+            f"{'sweep, sequential [runs/s]':38s} {sw['runs_per_s_sequential']:10.2f} "
+            f"{'worst':>10s} {sw['runs_per_s_sequential_worst']:10.2f}",
+            f"{'sweep, local cluster ' + str(sw['workers']) + ' workers [runs/s]':38s} "
+            f"{sw['runs_per_s_cluster_after_start']:10.2f} {'with start':>10s} "
+            f"{sw['runs_per_s_cluster']:10.2f}",
+            f"{'  speed-up vs sequential (worst)':38s} {sw['speedup_vs_sequential']:10.2f}x"
+            f" {sw['speedup_vs_sequential_worst']:9.2f}x{'':10s} {'>=1.8x':>14s}",
+            f"{'in-process closed loop [x real time]':38s} "
+            f"{sw['realtime_factor_in_process']:10.2f} {'worst':>10s} "
+            f"{sw['realtime_factor_in_process_worst']:10.2f} {'>=10x':>14s}",
+        ]
     return "\n".join(lines)

@@ -16,7 +16,11 @@ CONTRACT = {
     "follower": ("step_us_median", "step_us_p99"),
     "plant": ("tick_us_median", "tick_us_p99"),
     "loop": ("realtime_factor_lockstep", "latency_us_p50", "latency_us_p99", "late_commands",
-             "ticks"),
+             "ticks", "realtime_factor_in_process"),
+    "sweep": ("runs", "workers", "runs_per_s_sequential", "runs_per_s_sequential_worst",
+              "runs_per_s_cluster", "runs_per_s_cluster_after_start",
+              "speedup_vs_sequential", "speedup_vs_sequential_worst",
+              "realtime_factor_in_process"),
 }
 
 
@@ -37,3 +41,8 @@ def test_bench_quick_writes_the_contract(tmp_path):
     assert planner["objective_rel_diff_median"] < 1e-4   # the same plans, not just fast ones
     assert data["follower"]["step_us_median"] > 0 and data["plant"]["tick_us_median"] > 0
     assert "speed-up vs baseline" in proc.stdout
+    sweep = data["sweep"]
+    assert sweep["runs"] >= 2 and sweep["speedup_vs_sequential"] == \
+        sweep["runs_per_s_cluster_after_start"] / sweep["runs_per_s_sequential"]
+    assert sweep["runs_per_s_cluster"] <= sweep["runs_per_s_cluster_after_start"]
+    assert "sweep, local cluster" in proc.stdout

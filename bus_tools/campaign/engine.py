@@ -161,6 +161,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     client, cluster = _client(scheduler, workers)
+    cluster_start_s = time.perf_counter() - started
     dashboard = getattr(client, "dashboard_link", None)
     cases: dict[str, Case] = {}
     order: list[str] = []
@@ -291,6 +292,9 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     summary = write_summary(out_dir, spec, rows, {
         "runs": len(rows), "reused_from_earlier": reused, "wall_time_s": wall,
         "runs_per_s": (len(rows) - reused) / wall if wall > 0 else None,
+        "cluster_start_s": cluster_start_s,
+        "runs_per_s_after_start": (len(rows) - reused) / (wall - cluster_start_s)
+        if wall > cluster_start_s else None,
         "workers": workers if not scheduler else None,
         "scheduler": scheduler or os.environ.get(SCHEDULER_ENV) or "local",
         "failures": failures, "boundaries": boundaries})

@@ -36,6 +36,7 @@ OUTCOME_FIELDS: dict[str, pa.DataType] = {
     "plans_count": pa.int64(),
     "plans_failed": pa.int64(),
     "runaway": pa.bool_(),
+    "sim_time_s": pa.float64(),
     "safe": pa.bool_(),
     "error": pa.string(),
 }

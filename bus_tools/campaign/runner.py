@@ -150,7 +150,8 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
                     "min_obstacle_clearance_m": None, "max_abs_e_m": None, "collision": None,
                     "off_road": None, "final_speed_kmh": None, "max_past_road_edge_m": None,
                     "end_reason": None, "plans_count": None, "plans_failed": None,
-                    "plans_missed": None, "runaway": None, "safe": False, "error": error})
+                    "plans_missed": None, "runaway": None, "sim_time_s": None, "safe": False,
+                    "error": error})
         return row
     plans = summary.get("plans", {})
     reached = summary.get("reached_obstacle")
@@ -174,6 +175,7 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
         "plans_failed": int(plans.get("failed", 0)),
         "plans_missed": int(plans.get("missed", 0)),
         "runaway": bool(past_edge > RUNAWAY_PAST_EDGE_M or not stopped_or_ended),
+        "sim_time_s": float(summary["sim_time_s"]),
         "safe": not summary["collision"] and not summary["off_road"],
         "error": error,
     })
