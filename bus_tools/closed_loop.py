@@ -18,6 +18,7 @@ import numpy as np
 from ecu.constraints import ObstacleKnowledge, RoadKnowledge
 from ecu.controller import Controller, ControllerSettings
 from ecu.follower import Measurement
+from plant.model import PlantModel
 from plant.scenario import Scenario
 from plant.world import World
 
@@ -97,10 +98,12 @@ def trace_row(sample, out, reference, plan_id: int, edge: float) -> tuple:
 
 def run_closed_loop(scenario: Scenario, settings: ControllerSettings = ControllerSettings(),
                     until_s_m: float | None = None, max_ticks: int = 20_000,
-                    controller: Controller | None = None, keep_trace: bool = True) -> RunResult:
-    """Run ``scenario`` to its end with the controller in this process."""
+                    controller: Controller | None = None, keep_trace: bool = True,
+                    model: PlantModel | None = None) -> RunResult:
+    """Run ``scenario`` to its end with the controller in this process (``model``: a plant
+    model to reuse; building one compiles or loads its tick functions, ~0.1 s)."""
     wall_start = time.perf_counter()
-    world = World(scenario)
+    world = World(scenario, model)
     controller = controller or Controller(settings)
     controller.set_road(road_knowledge(scenario))
     trace = Trace()

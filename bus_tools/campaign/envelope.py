@@ -69,7 +69,7 @@ def write_envelope(path: Path, spec: SweepSpec, rows: list[dict], boundaries: li
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
     if spec.search is not None:
-        fig = _search_figure(plt, spec, boundaries)
+        fig = _search_figure(plt, spec, boundaries, rows)
     else:
         fig = _grid_figure(plt, Patch, spec, rows)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -173,7 +173,7 @@ def _grid_figure(plt, Patch, spec: SweepSpec, rows: list[dict]):
     return fig
 
 
-def _search_figure(plt, spec: SweepSpec, boundaries: list[dict]):
+def _search_figure(plt, spec: SweepSpec, boundaries: list[dict], rows: list[dict]):
     swept = _plot_axes(list(spec.axes))
     preferred_x = "obstacle.from_s_m" if "obstacle.from_s_m" in swept else None
     x_axis = preferred_x or (swept[0] if swept else None)
@@ -182,7 +182,7 @@ def _search_figure(plt, spec: SweepSpec, boundaries: list[dict]):
     columns = min(len(combos), _MAX_COLUMNS)
     rows_of_panels = math.ceil(len(combos) / columns)
     fig, axes = plt.subplots(rows_of_panels, columns, squeeze=False,
-                             figsize=(4.2 * columns + 0.8, 3.6 * rows_of_panels + 1.0),
+                             figsize=(max(4.2 * columns + 0.8, 7.5), 3.6 * rows_of_panels + 1.4),
                              sharex=True, sharey=True)
     search_axis = spec.search.axis
     markers = itertools.cycle("osD^v")
@@ -194,9 +194,19 @@ def _search_figure(plt, spec: SweepSpec, boundaries: list[dict]):
             pts = sorted((b[x_axis] if x_axis else 0.0, b["critical"]) for b in boundaries
                          if b["controller"] == controller and
                          all(b[n] == v for n, v in combo.items()))
-            ax.plot([p[0] for p in pts], [p[1] if p[1] is not None else float("nan")
-                                          for p in pts],
-                    marker=marker_of[controller], label=controller)
+            line, = ax.plot([p[0] for p in pts], [p[1] if p[1] is not None else float("nan")
+                                                  for p in pts],
+                            marker=marker_of[controller], label=f"{controller}: highest safe")
+            # every probe, so that a boundary that is not one (safe again above an unsafe
+            # value) shows: small dots safe, crosses unsafe, beside the controller's line
+            offset = (list(spec.controllers).index(controller) - 0.5) * 0.12 * _step(xs_all)
+            probes = [r for r in rows if r["controller"] == controller and
+                      all(r[n] == v for n, v in combo.items())]
+            for safe, marker in ((True, "."), (False, "x")):
+                chosen = [r for r in probes if bool(r["safe"]) == safe]
+                ax.scatter([(r[x_axis] if x_axis else 0.0) + offset for r in chosen],
+                           [r[search_axis] for r in chosen], marker=marker, s=16,
+                           color=line.get_color(), alpha=0.6, linewidths=0.8)
         if search_axis == "initial_speed_kmh" and x_axis == "obstacle.from_s_m":
             import numpy as np
             friction = combo.get("friction", spec.base_scenario.friction)
@@ -210,10 +220,13 @@ def _search_figure(plt, spec: SweepSpec, boundaries: list[dict]):
         ax.set_xlabel(LABELS.get(x_axis, x_axis or ""), fontsize=8)
         if k % columns == 0:
             ax.set_ylabel(f"highest safe {LABELS.get(search_axis, search_axis)}", fontsize=8)
-        ax.set_ylim(spec.search.low, spec.search.high * 1.02)
+        margin = 0.03 * (spec.search.high - spec.search.low)
+        ax.set_ylim(spec.search.low - margin, spec.search.high + margin)
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=7)
         if k == 0:
+            ax.scatter([], [], marker=".", color="grey", label="a probe: safe")
+            ax.scatter([], [], marker="x", color="grey", label="a probe: unsafe")
             ax.legend(fontsize=7)
     for extra in range(len(combos), rows_of_panels * columns):
         axes[extra // columns][extra % columns].set_visible(False)

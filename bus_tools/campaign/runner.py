@@ -49,6 +49,18 @@ def _planner(settings):
     return planner
 
 
+_MODEL = None
+
+
+def _plant_model():
+    """This process's plant model (its tick functions compiled or loaded once)."""
+    global _MODEL
+    if _MODEL is None:
+        from plant.model import PlantModel
+        _MODEL = PlantModel()
+    return _MODEL
+
+
 def _settings(case: Case):
     from dataclasses import replace
     from ecu.controller import ControllerSettings
@@ -104,7 +116,7 @@ def _run_in_process(case: Case) -> dict:
     settings = _settings(case)
     controller = Controller(settings, planner=_planner(settings))
     result = run_closed_loop(scenario_of(case), settings, controller=controller,
-                             keep_trace=False)
+                             keep_trace=False, model=_plant_model())
     return result.summary
 
 
