@@ -252,7 +252,8 @@ def cmd_ecu(args) -> int:
         raise CliError(str(exc)) from exc
     settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s,
                            stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None,
-                           realtime_backend="fatrop" if auto else None)
+                           realtime_backend="fatrop" if auto else None,
+                           realtime_priority=args.rt_priority)
     planner = MotionPlanner(controller.planner, controller.solver)
     injector = FaultInjector(faults, salt=2) if faults.any_frame_faults else None
     node_bus = NodeBus(open_bus(config), "ECU", faults=injector, secoc=_secoc(args),
@@ -277,6 +278,7 @@ def cmd_ecu(args) -> int:
                                       "controller": controller.kind,
                                       "mu_hat": controller.planner.mu_hat,
                                       "planner_backend": node.planner_backend,
+                                      "timing": node.timing(),
                                       **result.bus})
         if recorder is not None:
             recorder.finish(node)
@@ -529,7 +531,14 @@ def _call_forwarding_interrupt(argv: list[str]) -> int:
 
 
 def _launch(args, config: dict) -> int:
-    workdir = Path(tempfile.mkdtemp(prefix="moose-hil-run-"))
+    """Both nodes (and the recorder) as processes; their parts (summary, traces, plans, the
+    per-run SecOC key, recording parts) live in a private temporary directory that goes with
+    the run, however it ends."""
+    with tempfile.TemporaryDirectory(prefix="moose-hil-run-") as workdir:
+        return _launch_in(Path(workdir), args, config)
+
+
+def _launch_in(workdir: Path, args, config: dict) -> int:
     recording_id = str(uuid.uuid4())
     bus_args = ["--interface", str(config["interface"]), "--channel", str(config["channel"])]
     if args.can_config:
@@ -578,7 +587,8 @@ def _launch(args, config: dict) -> int:
                 [*_self_command(), *debug, "record", *bus_args, *log_args,
                  "--ready-file", str(ready)], env=env)
             _wait_for_file(ready, procs["recorder"], 30.0)
-        ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, *secoc_args,
+        rt_args = ["--rt-priority", str(args.rt_priority)]
+        ecu_cmd = [*_self_command(), *debug, "ecu", *bus_args, *secoc_args, *rt_args,
                    "--trace", str(ecu_trace),
                    "--plans", str(plans_file), "--planner-backend", args.planner_backend,
                    "--report", str(ecu_report), *rec_args_ecu]
@@ -590,7 +600,7 @@ def _launch(args, config: dict) -> int:
         if args.mu_hat is not None:
             ecu_cmd += ["--mu-hat", repr(args.mu_hat)]
         procs["ecu"] = subprocess.Popen(ecu_cmd, env=env)
-        plant_cmd = [*_self_command(), *debug, "plant", *bus_args, *secoc_args,
+        plant_cmd = [*_self_command(), *debug, "plant", *bus_args, *secoc_args, *rt_args,
                      "--scenario", args.scenario,
                      "--mode", args.mode, "--summary", str(summary_part),
                      "--trace", str(plant_trace), *rec_args_plant]
@@ -639,6 +649,11 @@ def _launch(args, config: dict) -> int:
                           "rejected_by_reason": ecu.get("rejected_by_reason")}
         if "faults" in summary and "faults_applied" in ecu:
             summary["faults"]["ecu"] = ecu["faults_applied"]
+    from .timing import verdict
+    summary["timing"] = verdict(summary.get("mode", args.mode),
+                                summary.get("timing", {}).get("plant"),
+                                json.loads(ecu_report.read_text()).get("timing")
+                                if ecu_report.exists() else None)
     if plans_file.exists():
         from .plans_io import load_plans
         plans = load_plans(plans_file)
@@ -667,6 +682,14 @@ def _launch(args, config: dict) -> int:
             summary.get("plans", {}).get("missed"):
         print("  (plain IPOPT, as in the paper, misses some of its 2 m budgets in real time; "
               "--planner-backend fatrop solves within them)")
+    timing = summary["timing"]
+    if not timing["valid"]:
+        print("warning: the real-time timing of this run cannot be trusted (the host fell "
+              "behind, not necessarily the controller):", file=sys.stderr)
+        for reason in timing["reasons"]:
+            print(f"  - {reason}", file=sys.stderr)
+        print("  give the nodes the CPU (a quieter host, --rt-priority N as root), or use "
+              "--mode lockstep, where timing is simulated", file=sys.stderr)
     from .faults import parse_faults
     stopped = parse_faults(args.faults).stop_node
     if interrupted:
@@ -714,6 +737,16 @@ def _print_summary(s: dict) -> None:
           f"latency p50 {bus.get('latency_us_p50', 0):.0f} us p99 "
           f"{bus.get('latency_us_p99', 0):.0f} us")
     print(f"  sim {s['sim_time_s']:.3f} s in {s['wall_time_s']:.1f} s wall")
+    t = s.get("timing") or {}
+    if t and not t.get("simulated"):
+        p, e = t.get("plant") or {}, t.get("ecu") or {}
+        print(f"  timing {'valid' if t['valid'] else 'NOT VALID'}: plant overruns "
+              f"{p.get('tick_overruns', '-')} (worst {p.get('tick_overrun_us_max', 0):.0f} us), "
+              f"late commands {p.get('late_commands', '-')} (at most "
+              f"{p.get('late_streak_max', '-')} in a row), ECU overruns "
+              f"{e.get('loop_overruns', '-')}, planner waited up to "
+              f"{e.get('planner_wait_ms_max', 0):.1f} ms for a CPU, starved plans "
+              f"{e.get('planner_starved_plans', '-')}")
 
 
 # -- parser ------------------------------------------------------------------------------------
@@ -736,6 +769,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_log_option(run)
     run.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     run.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
+    run.add_argument("--rt-priority", type=int, default=10, metavar="N",
+                     help="real time: both nodes' 1 kHz loops try SCHED_FIFO with priority N "
+                          "(0: do not, normal priority)")
     _add_secoc_options(run)
     _add_controller_options(run)
     run.set_defaults(func=cmd_run)
@@ -770,6 +806,9 @@ def build_parser() -> argparse.ArgumentParser:
     ecu.add_argument("--wait-for-plant-s", type=float, default=120.0)
     ecu.add_argument("--faults", metavar="SPEC", help="fault injection on the ECU's frames")
     ecu.add_argument("--report", metavar="PATH", help="save the ECU's own report (json)")
+    ecu.add_argument("--rt-priority", type=int, default=10, metavar="N",
+                     help="real time: the 1 kHz loop tries SCHED_FIFO with priority N, else "
+                          "nice -5 (0: do not, normal priority)")
     _add_controller_options(ecu)
     ecu.set_defaults(func=cmd_ecu)
 

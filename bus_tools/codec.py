@@ -32,6 +32,7 @@ number; they decode to their name as a ``str`` (an undefined number decodes to i
 
 from __future__ import annotations
 
+import importlib.resources
 import logging
 import math
 import numbers
@@ -67,7 +68,20 @@ from bus_tools.secoc import (
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_DBC_PATH = Path(__file__).resolve().parents[1] / "dbc" / "moose_hil.dbc"
+def _packaged_dbc_path() -> Path:
+    """The bus contract as the package has it: an installed wheel ships ``dbc/`` as the
+    package data of ``bus_tools.dbc``; a checkout (and its editable install, which cannot map
+    a sub-package onto another folder) has it at the top of the repository."""
+    try:
+        resource = importlib.resources.files("bus_tools.dbc") / "moose_hil.dbc"
+        if resource.is_file():
+            return Path(str(resource))
+    except ModuleNotFoundError:
+        pass
+    return Path(__file__).resolve().parents[1] / "dbc" / "moose_hil.dbc"
+
+
+DEFAULT_DBC_PATH = _packaged_dbc_path()
 DBC_PATH_ENV_VAR = "MOOSE_HIL_DBC"
 
 E2E_CRC_SIGNAL = "e2e_crc"
@@ -143,7 +157,7 @@ class SignalRangeError(SignalValueError):
 
 
 def resolve_dbc_path(path: str | os.PathLike[str] | None = None) -> Path:
-    """The DBC path: ``path`` if given, else $MOOSE_HIL_DBC, else the repository's DBC."""
+    """The DBC path: ``path`` if given, else $MOOSE_HIL_DBC, else the package's DBC."""
     if path is not None:
         return Path(path)
     from_env = os.environ.get(DBC_PATH_ENV_VAR)
