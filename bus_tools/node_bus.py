@@ -32,6 +32,7 @@ class NodeBus:
         self.secoc = self.packer.secoc
         self.frames_sent = 0
         self.send_errors = 0
+        self.last_rx_timestamp = 0.0
         self.faults = faults  # a bus_tools.faults.FaultInjector for this node's frames, or None
         # a bus_tools.framelog.FrameLog: every frame this node puts on the bus and every frame
         # it receives from others (udp_multicast hands a node its own frames back: not twice)
@@ -97,6 +98,7 @@ class NodeBus:
                                       f"receiving failed ({exc})") from exc
         if msg is None:
             return None
+        self.last_rx_timestamp = msg.timestamp  # the interface's receive time (time.time base)
         if self.frame_log is not None and not (
                 self._echoes_own and (msg.arbitration_id, bool(msg.is_extended_id))
                 in self._own_ids):

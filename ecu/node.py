@@ -75,6 +75,9 @@ class EcuSettings:
     realtime_planner_worker: str = "process"
     """Real time: where the planner solves, ``process`` (its own GIL: the 1 kHz loop never
     waits for the planner's Python) or ``thread`` (see ``ControllerSettings.planner_worker``)."""
+    realtime_priority: int = 10
+    """Real time: the 1 kHz loop tries SCHED_FIFO with this priority, else nice -5 (0: do not
+    try; the loop stays at normal priority)."""
     lockstep_overlap_solve: bool = True
     """Lockstep: solve each plan on a worker thread while the ticks before its start go on,
     and wait for it at its start (the same plans at the same ticks; see
@@ -143,6 +146,13 @@ class EcuNode:
         self._last_tick: int | None = None
         self._states_seen = 0
         self._records_sent = 0
+        self.scheduling = "normal"
+        # real time: what the ECU measures of its own timing (bus_tools.timing)
+        self._response_us: list[float] = []
+        self._planner_watch = None
+        self._plan_waits: list[tuple[float, float]] = []  # (cpu ms, waited ms) per plan
+        self._planner_starved = 0
+        self._loop_schedstat: tuple | None = None
 
     # -- knowledge from the bus ----------------------------------------------------------------
     def _on_road(self, sig: dict) -> None:
@@ -185,7 +195,9 @@ class EcuNode:
         if not synchronous:
             self.nb.defer_log()  # a --log is written after the run, not inside a tick
             from bus_tools.realtime import raise_priority
-            log.info("ECU loop scheduling: %s", raise_priority())
+            if self.settings.realtime_priority > 0:
+                self.scheduling = raise_priority(self.settings.realtime_priority)
+            log.info("ECU loop scheduling: %s", self.scheduling)
             # no cyclic garbage collection pauses in the 1 kHz loop (re-enabled at the end)
             gc.collect()
             gc.disable()
@@ -197,6 +209,15 @@ class EcuNode:
                            planner_worker=worker, planner=self.planner.params, solver=solver)
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
+        if not synchronous:
+            from bus_tools.timing import PlannerWatch, child_pids, thread_schedstat
+            self._loop_schedstat = thread_schedstat()
+            planners = child_pids("multiprocessing") if worker == "process" else []
+            if len(planners) == 1:
+                self._planner_watch = PlannerWatch(planners[0])
+            else:
+                log.info("planner process not identified (%s): its CPU waits are not measured",
+                         planners)
         if self._road is not None:
             self.controller.set_road(self._road)
         self.controller.set_obstacle(self._obstacle)
@@ -246,6 +267,18 @@ class EcuNode:
 
     def _send_new_plan_diagnostics(self) -> None:
         records = self.controller.records
+        if self._planner_watch is not None and self._records_sent < len(records):
+            # the planner solved exactly this plan since the previous record (bus_tools.timing)
+            interval = self._planner_watch.interval()
+            if interval is not None:
+                from bus_tools.timing import plan_starved
+                record = next((r for r in reversed(records[self._records_sent:])
+                               if math.isfinite(r.budget_ms)), records[-1])
+                self._plan_waits.append(interval)
+                if plan_starved(record.missed, record.solve_ms, record.budget_ms, interval[1]):
+                    self._planner_starved += 1
+                    log.warning("plan %d missed its budget (%.1f ms) waiting %.1f ms for a CPU",
+                                record.plan_id, record.budget_ms, interval[1])
         while self._records_sent < len(records):
             record = records[self._records_sent]
             self._records_sent += 1
@@ -259,6 +292,29 @@ class EcuNode:
                 "mu": _clip(_finite(record.mu), -5, 5),
                 "budget_ms": _clip(_finite(record.budget_ms), 0, 10000),
                 "slack_ms": _clip(_finite(record.budget_ms) - solve_ms, -10000, 10000)})
+
+    def timing(self) -> dict | None:
+        """What the ECU measured of its own real-time behaviour (None in lockstep)."""
+        if self.result.mode != "realtime":
+            return None
+        from bus_tools.timing import TICK_US, thread_schedstat
+        response = self._response_us
+        waits = self._plan_waits
+        out = {"steps": len(response),
+               "loop_overruns": sum(1 for r in response if r > TICK_US),
+               "response_us_p99": float(np.percentile(response, 99)) if response else 0.0,
+               "response_us_max": float(max(response)) if response else 0.0,
+               "scheduling": self.scheduling,
+               "plans_measured": len(waits) if self._planner_watch is not None else None,
+               "planner_starved_plans": self._planner_starved,
+               "planner_wait_ms_max": max((w for _, w in waits), default=0.0),
+               "planner_wait_ms_total": sum(w for _, w in waits),
+               "planner_cpu_ms_total": sum(c for c, _ in waits)}
+        if self._loop_schedstat is not None:
+            now = thread_schedstat()
+            if now is not None:
+                out["run_queue_wait_ms"] = (now[1] - self._loop_schedstat[1]) * 1e-6
+        return out
 
     def _send_status(self, state: str, error: str = "none") -> None:
         self.nb.send("ECU_STATUS", {"state": state, "plans_done": len(
@@ -318,6 +374,10 @@ class EcuNode:
                     self._on_state(sig)
                     # counted from our answer: our own solve time is not the plant's silence
                     last_state_ns = time.monotonic_ns()
+                    if self.result.mode == "realtime":  # the state's arrival -> handled
+                        response = (time.time() - self.nb.last_rx_timestamp) * 1e6
+                        if 0.0 <= response < 1e6:  # a clock the interface shares with ours
+                            self._response_us.append(response)
                 elif name == "ENV_ROAD":
                     self._on_road(sig)
                 elif name == "ENV_OBSTACLE":

@@ -155,6 +155,11 @@ class PlantNode:
         self.duplicate_answers = 0
         self.state_resends = 0
         self.late_commands = 0
+        self.late_streak = 0
+        self.late_streak_max = 0
+        self.tick_overruns = 0
+        self.tick_overrun_ns_max = 0
+        self._loop_schedstat: tuple | None = None
         self.fallback: dict | None = None
         self.ecu_state = "unknown"
         self._sent_ns: dict[int, int] = {}
@@ -347,6 +352,10 @@ class PlantNode:
                     break
             if k > 0 and self._last_command_tick < k:
                 self.late_commands += 1
+                self.late_streak += 1
+                self.late_streak_max = max(self.late_streak_max, self.late_streak)
+            else:
+                self.late_streak = 0
             if self.fallback is None and k - self._last_command_tick > fallback_ticks and k > \
                     fallback_ticks:
                 self.command_timeouts += 1
@@ -355,6 +364,37 @@ class PlantNode:
             self._apply_command()
             self._record_tick()
             world.advance()
+            # an overrun: this tick's work ended after the next tick's deadline
+            over = time.monotonic_ns() - deadline - tick_ns
+            if over > 0:
+                self.tick_overruns += 1
+                self.tick_overrun_ns_max = max(self.tick_overrun_ns_max, over)
+
+    def timing(self) -> dict:
+        """What the plant measured of its own real-time behaviour (bus_tools.timing)."""
+        jitter = self.jitter_us
+        out = {"ticks": self.world.tick, "tick_overruns": self.tick_overruns,
+               "tick_overrun_us_max": self.tick_overrun_ns_max * 1e-3,
+               "tick_late_us_p99": _percentile(jitter, 99),
+               "tick_late_us_max": float(max(jitter)) if jitter else 0.0,
+               "late_commands": self.late_commands, "late_streak_max": self.late_streak_max,
+               "plan_budget_ms_min": self._plan_budget_ms_min(),
+               "scheduling": self.scheduling}
+        if self._loop_schedstat is not None:
+            from bus_tools.timing import thread_schedstat
+            now = thread_schedstat()
+            if now is not None:
+                out["run_queue_wait_ms"] = (now[1] - self._loop_schedstat[1]) * 1e-6
+        return out
+
+    def _plan_budget_ms_min(self) -> float:
+        """The shortest plan budget the ECU reported (ECU_PLAN_DIAG), else the time to drive
+        the 2 m replanning distance at the initial speed."""
+        budgets = [float(p["budget_ms"]) for p in self.plan_diagnostics
+                   if float(p.get("budget_ms", 0.0)) > 0.0]
+        if budgets:
+            return min(budgets)
+        return 2000.0 / max(self.scenario.initial_speed_mps, 0.1)
 
     def _try_realtime_priority(self) -> None:
         if self.settings.realtime_priority <= 0:
@@ -377,6 +417,8 @@ class PlantNode:
                 # for milliseconds; the run's few thousand objects are collected afterwards
                 gc.collect()
                 gc.disable()
+                from bus_tools.timing import thread_schedstat
+                self._loop_schedstat = thread_schedstat()
                 try:
                     self._realtime_loop()
                 finally:
@@ -437,6 +479,8 @@ class PlantNode:
                                                     (error or status)),
             "status": status, "ecu_state": self.ecu_state, "scheduling": self.scheduling,
         }
+        from bus_tools.timing import verdict
+        summary["timing"] = verdict(self.settings.mode, self.timing(), None)
         if self.jitter_us:
             summary["bus"]["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)
             summary["bus"]["tick_jitter_us_p99"] = _percentile(self.jitter_us, 99)

@@ -1,0 +1,161 @@
+"""Timing you can trust: each node's own measurements, the verdict, and real-time runs on a quiet
+host (valid) and on one where two busy loops take both cores from nodes without real-time
+priority (not valid, and `run` warns)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bus_tools import netns
+from bus_tools.timing import (PlannerWatch, child_pids, plan_starved, process_schedstat,
+                              thread_schedstat, verdict)
+
+MOOSE = str(Path(sys.executable).with_name("moose-hil"))
+
+CLEAN_PLANT = {"ticks": 3000, "tick_overruns": 3, "tick_overrun_us_max": 420.0,
+               "late_commands": 12, "late_streak_max": 2, "plan_budget_ms_min": 80.0}
+CLEAN_ECU = {"steps": 3000, "loop_overruns": 2, "response_us_max": 1500.0,
+             "planner_starved_plans": 0, "planner_wait_ms_max": 3.0}
+
+
+def test_lockstep_timing_is_simulated_and_valid():
+    t = verdict("lockstep", None, None)
+    assert t["valid"] is True and t["simulated"] is True and "simulated" in t["note"]
+
+
+def test_a_run_within_every_limit_is_valid():
+    t = verdict("realtime", CLEAN_PLANT, CLEAN_ECU)
+    assert t["valid"] is True and t["reasons"] == [] and t["simulated"] is False
+    assert t["limits"]["max_late_streak"] == 8  # a tenth of the 80 ms budget, in 1 ms ticks
+    assert t["plant"] == CLEAN_PLANT and t["ecu"] == CLEAN_ECU
+
+
+@pytest.mark.parametrize("plant, ecu, expected", [
+    ({"late_commands": 151}, {}, "151 of 3000 commands were late (> 5%)"),
+    ({"late_streak_max": 9}, {}, "9 commands in a row were late (> 8 ticks"),
+    ({"tick_overrun_us_max": 8500.0}, {}, "the plant stalled: a tick ended 8.5 ms after"),
+    ({}, {"planner_starved_plans": 1, "planner_wait_ms_max": 61.0},
+     "1 plans missed their budget only because the planner waited for a CPU (worst wait 61.0"),
+])
+def test_each_limit_makes_the_run_invalid_and_says_why(plant, ecu, expected):
+    t = verdict("realtime", {**CLEAN_PLANT, **plant}, {**CLEAN_ECU, **ecu})
+    assert t["valid"] is False
+    assert len(t["reasons"]) == 1 and t["reasons"][0].startswith(expected), t["reasons"]
+
+
+def test_the_gap_limit_follows_the_plan_budget_and_late_reasons_name_the_nodes():
+    slow = {**CLEAN_PLANT, "late_streak_max": 15, "plan_budget_ms_min": 200.0}
+    assert verdict("realtime", slow, CLEAN_ECU)["valid"] is True  # 20 ticks at 200 ms
+    fast = {**slow, "plan_budget_ms_min": 80.0}
+    t = verdict("realtime", fast, {**CLEAN_ECU, "loop_overruns": 40})
+    assert t["valid"] is False
+    assert "the plant overran 3 ticks; the ECU handled 40 states more than a tick late" in \
+        t["reasons"][0]
+
+
+def test_a_node_missing_makes_the_verdict_incomplete_not_invalid():
+    t = verdict("realtime", CLEAN_PLANT, None)
+    assert t["valid"] is True and t["incomplete"] == "no timing from the ECU"
+
+
+def test_a_miss_is_the_hosts_only_when_the_cpu_wait_explains_it():
+    assert plan_starved(True, 100.0, 80.0, 30.0)        # 70 ms of its own: the host's miss
+    assert not plan_starved(True, 100.0, 80.0, 10.0)    # 90 ms of its own: the controller's
+    assert not plan_starved(False, 100.0, 80.0, 90.0)   # not missed
+    assert not plan_starved(True, 100.0, 80.0, None)    # not measured
+    assert plan_starved(True, math.nan, 80.0, 85.0)     # never ready (> 2 budgets), waited more
+    assert not plan_starved(True, math.nan, 80.0, 20.0)
+
+
+def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
+    before = thread_schedstat()
+    if before is None:
+        pytest.skip("no /proc/.../schedstat on this kernel (CONFIG_SCHED_INFO)")
+    end = time.perf_counter() + 0.05
+    while time.perf_counter() < end:
+        pass
+    after = thread_schedstat()
+    assert after[0] - before[0] >= 40e6  # 50 ms of spinning, on a CPU for at least 40
+    assert process_schedstat(os.getpid())[0] >= after[0]
+    child = subprocess.Popen([sys.executable, "-c",
+                              "import sys, time\nend = time.time() + float(sys.argv[1])\n"
+                              "while time.time() < end: pass\ntime.sleep(30)",
+                              "0.2", "moose-hil-planner-probe"])
+    try:
+        deadline = time.monotonic() + 10
+        while not child_pids("moose-hil-planner-probe") and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert child_pids("moose-hil-planner-probe") == [child.pid]
+        watch = PlannerWatch(child.pid)
+        time.sleep(0.4)  # the child spins for 0.2 s of it
+        cpu, waited = watch.interval()
+        assert cpu > 50.0 and waited >= 0.0
+    finally:
+        child.kill()
+        child.wait()
+
+
+# -- real-time runs ----------------------------------------------------------------------------
+needs_netns = pytest.mark.skipif(not netns.can_unshare(),
+                                 reason="no private network namespace (needs root and unshare -n)")
+
+
+def realtime_run(tmp_path: Path, name: str, *extra: str) -> tuple[dict, str]:
+    summary = tmp_path / f"{name}.json"
+    proc = subprocess.run(netns.private_netns_command(
+        [MOOSE, "run", "--interface", "udp_multicast", "--scenario", "moving", "--mode",
+         "realtime", "--until-s", "10", "--summary", str(summary), *extra]),
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    return json.loads(summary.read_text()), proc.stdout + proc.stderr
+
+
+@needs_netns
+@pytest.mark.slow
+def test_a_quiet_realtime_run_is_valid(tmp_path):
+    # The virtual machines this runs on lose a virtual CPU to their host for 100 ms now and then
+    # (a SCHED_FIFO loop alone on an idle guest sees it): the verdict rightly flags such a run.
+    # A quiet host passes in one of three short runs; a wrong verdict fails all three.
+    attempts = []
+    for attempt in range(3):
+        summary, output = realtime_run(tmp_path, f"quiet{attempt}")
+        timing = summary["timing"]
+        attempts.append(timing["reasons"])
+        assert timing["simulated"] is False and "plant" in timing and "ecu" in timing
+        assert timing["plant"]["ticks"] == summary["ticks"] > 300
+        assert timing["ecu"]["steps"] >= summary["ticks"] - 5
+        assert timing["ecu"]["plans_measured"] == summary["plans"]["count"] > 0
+        if timing["valid"]:
+            assert timing["reasons"] == []
+            assert "cannot be trusted" not in output and "timing valid" in output
+            return
+    pytest.fail(f"three quiet real-time runs all judged not valid: {attempts}")
+
+
+@needs_netns
+@pytest.mark.slow
+def test_two_busy_loops_and_no_realtime_priority_make_the_run_not_valid(tmp_path):
+    spin = [sys.executable, "-c", "while True: pass"]
+    loops = [subprocess.Popen(spin) for _ in range(2)]  # one per core of a 2-core machine
+    try:
+        summary, output = realtime_run(tmp_path, "loaded", "--rt-priority", "0")
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
+    timing = summary["timing"]
+    assert timing["valid"] is False and timing["reasons"], timing
+    assert timing["plant"]["scheduling"] == "normal" and timing["ecu"]["scheduling"] == "normal"
+    assert timing["plant"]["late_commands"] > 0 and timing["plant"]["tick_overruns"] > 0
+    assert "warning: the real-time timing of this run cannot be trusted" in output
+    assert "timing NOT VALID" in output
+    for reason in timing["reasons"]:
+        assert reason in output
