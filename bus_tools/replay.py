@@ -13,9 +13,13 @@ Which tick a recorded command acts on:
   timed out and engaged its fallback at k. A lockstep recording replays to the bit.
 - realtime: the plant takes commands until its deadline of k + 1 minus the integration margin,
   or until the one answering k. The deadlines are estimated from the log's own timestamps (the
-  earliest state frame against its tick), so a command that arrived within some tens of
-  microseconds of a cut-off may land one tick off: a real-time recording replays closely, not
-  necessarily to the bit, and the report says where it first differs.
+  earliest state frame against its tick). Where that leaves it open (a command logged near a
+  cut-off; a plant behind its clock, which reads nothing more once past its cut-off), every
+  reading up to ``AMBIGUITY_S`` past the cut-off is tried and the one that reproduces the next
+  recorded state is taken (``ambiguous_ticks_resolved``). Successive commands differ by
+  hundredths of a N m, so a wrong reading can still reproduce the next state's bits and show
+  only later: a real-time recording replays closely, not always to the bit, and the report
+  says where it first differs.
 
 A log without PLANT_STATE frames (a recording of a real ECU's commands alone) is replayed by
 ``tick_answered`` as in lockstep; there is nothing to compare, the report gives the judged run.
@@ -64,8 +68,8 @@ class _State:
 
 
 AMBIGUITY_S = 250e-6
-"""Real time: a command logged this close to a tick's estimated cut-off may have been taken by
-either tick (the estimate's error, the plant's wake-up); the replay tries both."""
+"""Real time: a command logged up to this long after a tick's estimated cut-off may still have
+been taken by that tick (the estimate's error, the plant's wake-up)."""
 
 
 @dataclass
@@ -271,10 +275,14 @@ def replay(log_path: str | Path, scenario: Scenario, mode: str | None = None,
                 cut = start_s + k * tick_s + cutoff_s
                 taken = window.take(k, lambda n, cmd: cmd.timestamp >= cut)
                 if k + 1 in states and not matches_next(k, taken):
-                    # the timestamps leave it open: the reading that gives the next state
-                    near = [n for n in range(window.i, len(commands))
-                            if abs(commands[n].timestamp - cut) <= AMBIGUITY_S]
-                    for stop in sorted({*near, *(n + 1 for n in near)}):
+                    # the timestamps leave it open (a plant behind its clock reads nothing
+                    # after its cut-off, even what was waiting): every reading from "nothing
+                    # new" to "up to AMBIGUITY_S after the cut-off", nearest first, and the one
+                    # that gives the next recorded state
+                    last = window.i
+                    while last < len(commands) and commands[last].timestamp < cut + AMBIGUITY_S:
+                        last += 1
+                    for stop in sorted(range(window.i, last + 1), key=lambda n: abs(n - taken.i)):
                         other = window.take(k, lambda n, cmd, stop=stop: n >= stop)
                         if other.i != taken.i and matches_next(k, other):
                             taken = other

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
-SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "record")
+SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "record",
+               "replay")
 
 
 def moose(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -36,7 +37,8 @@ def test_each_subcommand_has_help(name):
 def test_run_help_has_the_contract_options():
     out = moose("run", "--help").stdout
     for option in ("--scenario", "--mode", "--interface", "--channel", "--rrd", "--spawn",
-                   "--connect", "--figures", "--summary", "--candump", "--until-s", "--faults"):
+                   "--connect", "--figures", "--summary", "--candump", "--until-s", "--faults",
+                   "--log", "--rt-priority"):
         assert option in out
 
 

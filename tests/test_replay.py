@@ -58,6 +58,7 @@ def test_run_in_a_user_made_namespace_uses_udp_multicast_there(lockstep_run):
     assert "namespace is private (lo only)" in lockstep_run["stderr"]
     assert summary["logs"] == [str(p) for p in lockstep_run["logs"]]
     assert summary["bus"]["rejected"] == 0 and summary["status"] == "finished"
+    assert summary["timing"]["valid"] is True and summary["timing"]["simulated"] is True
 
 
 @needs_netns

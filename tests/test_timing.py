@@ -126,8 +126,20 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
     # A quiet host passes in one of three short runs; a wrong verdict fails all three.
     attempts = []
     for attempt in range(3):
-        summary, output = realtime_run(tmp_path, f"quiet{attempt}")
+        log = tmp_path / f"quiet{attempt}.blf"
+        summary, output = realtime_run(tmp_path, f"quiet{attempt}", "--log", str(log))
         timing = summary["timing"]
+        if attempt == 0:  # the real-time log replays closely (bus_tools.replay)
+            report = tmp_path / "replay.json"
+            replayed = subprocess.run([MOOSE, "replay", str(log), "--scenario", "moving",
+                                       "--json", str(report)], capture_output=True, text=True,
+                                      timeout=300)
+            assert replayed.returncode in (0, 3), replayed.stderr
+            report = json.loads(report.read_text())
+            assert report["mode"] == "realtime"
+            assert report["ticks_compared"] == summary["ticks"]
+            assert report["max_abs_diff"].get("s", 0.0) < 0.01
+            assert report["max_abs_diff"].get("vx", 0.0) < 0.01
         attempts.append(timing["reasons"])
         assert timing["simulated"] is False and "plant" in timing and "ecu" in timing
         assert timing["plant"]["ticks"] == summary["ticks"] > 300
