@@ -226,6 +226,10 @@ def cmd_plant(args) -> int:
     print(f"plant: {s['end_reason']}; v at obstacle {_kmh_at_obstacle(s)}, "
           f"clearance {s['min_obstacle_clearance_m']:.2f} m, collision {s['collision']}, "
           f"off road {s['off_road']}, {s['plans']['count']} plans", file=sys.stderr)
+    timing = s.get("timing") or {}
+    if not timing.get("valid", True):
+        print("plant: real-time timing NOT VALID (the host fell behind): "
+              + "; ".join(timing.get("reasons", [])), file=sys.stderr)
     return 0
 
 
