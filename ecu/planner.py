@@ -66,6 +66,12 @@ class PlannerParams:
     """g."""
     replan_distance_m: float = 2.0
     """A new plan every this many metres; also the lead distance of the start-state prediction."""
+    c_bound: float = 1e6
+    """Weight of the exact (L1) penalty on violations of (12c) in the best-effort problem
+    (beyond the paper; EQUATIONS.md section 2): per metre and node. Far above what the
+    objective (sum of w, the margin penalties (10)) pays for keeping a bound at mu ~ mu_hat,
+    far below what c_mu (11) charges for a friction the car does not have: a best-effort plan
+    brakes and steers back at mu ~ mu_hat and leaves (12c) violated only where it must."""
 
     @property
     def ds_m(self) -> float:
@@ -103,6 +109,11 @@ class SolverSettings:
     scenarios take at most about 80 from a warm start)."""
     rescue_mu_init: float = 0.1
     """fatrop with ``rescue``: the second attempt's initial barrier parameter."""
+    best_effort: bool = True
+    """Build (12) a second time with soft drivable-area bounds (12c) (an L1 slack per node and
+    side, weight ``PlannerParams.c_bound``) and solve that one, instead of the paper's, when the
+    start state already violates (12c): at node 0, or at node 1, which forward Euler fixes
+    from the start. (12) is then infeasible whatever mu; every other plan is the paper's."""
     friction_offset: bool = True
     """Solve for the friction slack as its offset from mu_hat, mu = mu_hat + dmu (the same NLP
     (12), another variable): c_mu (mu - mu_hat)^2 with c_mu = 1e10 has a gradient of
@@ -195,6 +206,12 @@ class Plan:
     start_state: np.ndarray = field(default_factory=lambda: np.zeros(N_X))
     emin: np.ndarray | None = None
     emax: np.ndarray | None = None
+    kappa: np.ndarray | None = None
+    """Road curvature at the nodes (None: a straight braking plan's 0)."""
+    best_effort: bool = False
+    """Solved as the best-effort problem (soft (12c)) because the start violated (12c)."""
+    bound_violation_m: float = 0.0
+    """Largest violation of (12c) by e over nodes 1..N (0 for a plan of the hard problem)."""
     # kept for warm starts
     primal: np.ndarray | None = None
     lam_x: np.ndarray | None = None
@@ -213,6 +230,25 @@ class Plan:
         i = self.interval_index(s_m)
         sigma = float(np.interp(s_m, self.s_nodes, self.sigma))
         return float(self.av[i]), float(self.a_perp[i]), sigma
+
+    def state_at(self, s_m: float) -> tuple[float, float, float]:
+        """(e, sigma, w) of the plan at ``s_m``, interpolated between the nodes."""
+        return (float(np.interp(s_m, self.s_nodes, self.e)),
+                float(np.interp(s_m, self.s_nodes, self.sigma)),
+                float(np.interp(s_m, self.s_nodes, self.w)))
+
+    def elapsed_s_at(self, s_m: float) -> float:
+        """Time the planned particle takes from the start to ``s_m``: dt/ds of (7),
+        integrated like (12b) (forward Euler over the nodes), interpolated in between."""
+        times = self.__dict__.get("_elapsed_nodes")
+        if times is None:
+            kappa = np.zeros(len(self.s_nodes)) if self.kappa is None else self.kappa
+            f = 1.0 - kappa * self.e
+            v = np.sqrt(np.maximum(self.w, 1e-6))
+            dt = np.diff(self.s_nodes) * f[:-1] / (v[:-1] * np.cos(self.sigma[:-1]))
+            times = np.concatenate(([0.0], np.cumsum(dt)))
+            self.__dict__["_elapsed_nodes"] = times
+        return float(np.interp(s_m, self.s_nodes, times))
 
 
 def braking_plan(start_s_m: float, speed_mps: float, params: PlannerParams, plan_id: int = 0,
@@ -246,6 +282,30 @@ def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: fl
     return x
 
 
+@dataclass
+class _Nlp:
+    """One build of (12): the paper's problem or its best-effort variant, with its layout."""
+
+    soft: bool
+    solver: ca.Function
+    rescue_solver: ca.Function | None
+    nz: int
+    lbg: np.ndarray
+    ubg: np.ndarray
+    g_per_stage: int
+    ix_all: np.ndarray
+    """Indices of [e, sigma, w] (and fatrop's per-stage mu) at the N + 1 nodes."""
+    ix: np.ndarray
+    iu: np.ndarray
+    imu: np.ndarray
+    islack: np.ndarray | None
+    """Soft: indices of (sl_i, sh_i) at the N + 1 nodes."""
+    iu_slack: np.ndarray | None
+    """Soft with fatrop: the controls that carry the next node's slacks."""
+    objective_scale: float
+    objective_function: ca.Function
+
+
 class MotionPlanner:
     """The NLP (12), built once; ``solve`` returns a ``Plan``."""
 
@@ -258,10 +318,6 @@ class MotionPlanner:
 
     # -- construction -------------------------------------------------------------------------
     def _build(self) -> None:
-        p = self.params
-        n = p.n_intervals
-        ds = p.ds_m
-        g = p.gravity_mps2
         backend = self.settings.backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown planner backend {backend!r}: expected one of "
@@ -269,19 +325,53 @@ class MotionPlanner:
         # fatrop needs the stage-wise layout [x0, u0, ..., xN] with every variable in a stage:
         # mu becomes a 4th state with mu_{i+1} = mu_i (the same NLP, written stage by stage)
         self._mu_per_stage = backend == "fatrop"
-        nxs = N_X + 1 if self._mu_per_stage else N_X
+        self._mu_offset = self.params.mu_hat if self.settings.friction_offset else 0.0
+        compiler = self._jit_compiler()
+        self.jit = compiler is not None
+        self._rescue_attempt = self._mu_per_stage and self.settings.rescue
+        self._first_max_iter = (self.settings.first_max_iter if self._rescue_attempt
+                                else self.settings.max_iter)
+        hard = self._build_nlp(False, compiler)
+        self._hard = hard
+        self._soft = self._build_nlp(True, compiler) if self.settings.best_effort else None
+        # the paper's problem, by the names the rest of the planner uses
+        self.solver, self._rescue_solver = hard.solver, hard.rescue_solver
+        self.objective_function = hard.objective_function
+        self._nz, self._lbg, self._ubg = hard.nz, hard.lbg, hard.ubg
+        self._g_per_stage = hard.g_per_stage
+        self._objective_scale = hard.objective_scale
+        self._ix_all, self._ix, self._iu, self._imu = hard.ix_all, hard.ix, hard.iu, hard.imu
+
+    def _build_nlp(self, soft: bool, compiler: str | None) -> "_Nlp":
+        """(12) as a parametric nlpsol. ``soft``: the best-effort variant, where (12c) becomes
+        e_i + sl_i >= emin_i, e_i - sh_i <= emax_i with sl, sh >= 0 and c_bound (sl + sh) in
+        the objective (an exact penalty: with c_bound above the bounds' multipliers, a problem
+        that has a solution within (12c) gets that one, with zero slack)."""
+        p = self.params
+        n = p.n_intervals
+        ds = p.ds_m
+        g = p.gravity_mps2
+        per_stage = self._mu_per_stage
+        # fatrop: the slacks of node i are states of stage i (sl_{i+1} = vl_i, vl_i a control),
+        # so that every constraint stays within one stage; IPOPT: two vectors after mu
+        soft_states = 2 if soft and per_stage else 0
+        nxs = (N_X + 1 if per_stage else N_X) + soft_states
+        nus = N_U + soft_states
         xs = [ca.SX.sym(f"x{i}", nxs) for i in range(n + 1)]
-        us = [ca.SX.sym(f"u{i}", N_U) for i in range(n)]
-        mu_single = None if self._mu_per_stage else ca.SX.sym("mu")
+        us = [ca.SX.sym(f"u{i}", nus) for i in range(n)]
+        mu_single = None if per_stage else ca.SX.sym("mu")
         par_x0 = ca.SX.sym("x_start", N_X)  # only used by the (redundant) bounds, kept for clarity
         par_kappa = ca.SX.sym("kappa", n + 1)
         par_emin = ca.SX.sym("emin", n + 1)
         par_emax = ca.SX.sym("emax", n + 1)
-
-        self._mu_offset = p.mu_hat if self.settings.friction_offset else 0.0
+        if soft and not per_stage:
+            sl_vec, sh_vec = ca.SX.sym("sl", n + 1), ca.SX.sym("sh", n + 1)
+            slacks = [(sl_vec[i], sh_vec[i]) for i in range(n + 1)]
+        elif soft:
+            slacks = [(xs[i][N_X + 1], xs[i][N_X + 2]) for i in range(n + 1)]
 
         def slack_of(i):  # the decision variable: mu, or dmu = mu - mu_hat
-            return xs[i][N_X] if self._mu_per_stage else mu_single
+            return xs[i][N_X] if per_stage else mu_single
 
         def mu_of(i):
             return slack_of(i) + p.mu_hat if self.settings.friction_offset else slack_of(i)
@@ -294,13 +384,21 @@ class MotionPlanner:
             objective += w_i + p.c_e * p_left**2 + p.c_e * p_right**2
         friction_excess = slack_of(0) if self.settings.friction_offset else mu_of(0) - p.mu_hat
         objective += p.c_mu * friction_excess ** 2  # (11), once, not inside the sum
+        if soft:
+            objective += p.c_bound * sum(lo + hi for lo, hi in slacks)
+
+        def soft_bounds(i):  # (12c) with slacks: e_i + sl_i >= emin_i, e_i - sh_i <= emax_i
+            lo, hi = slacks[i]
+            return ca.vertcat(xs[i][0] + lo - par_emin[i], xs[i][0] - hi - par_emax[i])
 
         constraints, lbg, ubg, equality = [], [], [], []
         for i in range(n):
             de, dsig, dw = particle_rhs(p, xs[i][:N_X], us[i], par_kappa[i])
             gap = xs[i + 1][:N_X] - xs[i][:N_X] - ds * ca.vertcat(de, dsig, dw)      # (12b)
-            if self._mu_per_stage:
+            if per_stage:
                 gap = ca.vertcat(gap, xs[i + 1][N_X] - xs[i][N_X])
+            if soft_states:
+                gap = ca.vertcat(gap, xs[i + 1][N_X + 1:] - us[i][N_U:])
             constraints.append(gap)
             lbg += [0.0] * nxs
             ubg += [0.0] * nxs
@@ -317,58 +415,86 @@ class MotionPlanner:
             lbg += [-ca.inf, 0.0, 0.0, -ca.inf, 0.0]
             ubg += [0.0, ca.inf, ca.inf, 0.0, ca.inf]
             equality += [False] * 5
+            if soft:
+                constraints.append(soft_bounds(i))
+                lbg += [0.0, -ca.inf]
+                ubg += [ca.inf, 0.0]
+                equality += [False] * 2
+        if soft:
+            constraints.append(soft_bounds(n))
+            lbg += [0.0, -ca.inf]
+            ubg += [ca.inf, 0.0]
+            equality += [False] * 2
 
         blocks = []
         for i in range(n):
             blocks += [xs[i], us[i]]
-        blocks += [xs[n]] if self._mu_per_stage else [xs[n], mu_single]
+        blocks += [xs[n]] if per_stage else [xs[n], mu_single]
+        if soft and not per_stage:
+            blocks += [sl_vec, sh_vec]
         z = ca.vertcat(*blocks)
         params_vec = ca.vertcat(par_x0, par_kappa, par_emin, par_emax)
-        self._objective_scale = FATROP_OBJECTIVE_SCALE if self._mu_per_stage else 1.0
-        nlp = {"x": z, "f": objective * self._objective_scale, "g": ca.vertcat(*constraints),
+        objective_scale = FATROP_OBJECTIVE_SCALE if per_stage else 1.0
+        nlp = {"x": z, "f": objective * objective_scale, "g": ca.vertcat(*constraints),
                "p": params_vec}
-        self._nz = z.numel()
-        self._lbg = np.array(lbg)
-        self._ubg = np.array(ubg)
-        self._g_per_stage = nxs + 5
-        self.objective_function = ca.Function("objective", [z, params_vec], [objective])
-        plugin = "fatrop" if self._mu_per_stage else "ipopt"
-        compiler = self._jit_compiler()
-        self.jit = compiler is not None
+        plugin = "fatrop" if per_stage else "ipopt"
         options = self._solver_options(equality)
-        self._rescue_attempt = self._mu_per_stage and self.settings.rescue
-        self._first_max_iter = (self.settings.first_max_iter if self._rescue_attempt
-                                else self.settings.max_iter)
-        if self._mu_per_stage:
+        if per_stage:
             options["fatrop"]["max_iter"] = self._first_max_iter
-        self.solver = self._nlpsol(plugin, nlp, options, compiler)
-        self._rescue_solver = None
+        if soft and per_stage:
+            # the slacks' multipliers (c_bound, scaled: 100) hold fatrop's scaled dual
+            # infeasibility near 5e-5 once a best-effort plan has converged (a start 0.2 m
+            # off the road: 402 iterations unconverged, at 1e-4: 51, the same plan as IPOPT's)
+            options["fatrop"]["tol_acceptable"] = 1e-4
+        if soft and not per_stage:
+            # IPOPT scales an objective whose gradient exceeds 100 at the start (c_bound's is
+            # 1e6) by 100 / 1e6, and then stops where the paper's objective has converged to
+            # only ~1e-5; (12) itself is not scaled: neither is its best-effort form
+            options["ipopt"]["nlp_scaling_method"] = "none"
+        name = "motion_planner_soft" if soft else "motion_planner"
+        solver = self._nlpsol(plugin, nlp, options, compiler, name)
+        rescue_solver = None
         if self._rescue_attempt:
             rescue = self._solver_options(equality)
             rescue["fatrop"]["mu_init"] = self.settings.rescue_mu_init
-            self._rescue_solver = self._nlpsol(plugin, nlp, rescue, compiler)
+            rescue["fatrop"]["tol_acceptable"] = options["fatrop"]["tol_acceptable"]
+            rescue_solver = self._nlpsol(plugin, nlp, rescue, compiler, name)
         # indices into z
-        stride = nxs + N_U
-        self._ix_all = np.array([[i * stride + j for j in range(nxs)] for i in range(n + 1)])
-        self._ix = self._ix_all[:, :N_X]
-        self._iu = np.array([[i * stride + nxs + j for j in range(N_U)] for i in range(n)])
-        self._imu = self._ix_all[:, N_X] if self._mu_per_stage else np.array([self._nz - 1])
+        nz = z.numel()
+        stride = nxs + nus
+        ix_all = np.array([[i * stride + j for j in range(nxs)] for i in range(n + 1)])
+        iu = np.array([[i * stride + nxs + j for j in range(nus)] for i in range(n)])
+        if per_stage:
+            imu = ix_all[:, N_X]
+            isl = ix_all[:, N_X + 1:N_X + 3] if soft else None
+        else:
+            imu = np.array([n * stride + nxs])
+            isl = (imu[0] + 1 + np.array([[i, n + 1 + i] for i in range(n + 1)])
+                   if soft else None)
+        return _Nlp(soft=soft, solver=solver, rescue_solver=rescue_solver, nz=nz,
+                    lbg=np.array(lbg), ubg=np.array(ubg),
+                    g_per_stage=nxs + 5 + (2 if soft else 0),
+                    ix_all=ix_all[:, :nxs - soft_states], ix=ix_all[:, :N_X],
+                    iu=iu[:, :N_U], imu=imu, islack=isl, iu_slack=iu[:, N_U:] if soft_states
+                    else None, objective_scale=objective_scale,
+                    objective_function=ca.Function("objective", [z, params_vec], [objective]))
 
     @staticmethod
-    def _nlpsol(plugin: str, nlp: dict, options: dict, compiler: str | None) -> ca.Function:
+    def _nlpsol(plugin: str, nlp: dict, options: dict, compiler: str | None,
+                name: str = "motion_planner") -> ca.Function:
         if compiler is None:
-            return ca.nlpsol("motion_planner", plugin, nlp, options)
+            return ca.nlpsol(name, plugin, nlp, options)
         with _jit_directory() as directory:
             # the directory goes with its files right after loading (cleanup off: casadi
             # would try again at exit); the loaded library stays mapped
             options = {**options, "jit": True, "compiler": "shell",
-                       "jit_name": "moose_planner", "jit_temp_suffix": False,
+                       "jit_name": name.replace("motion", "moose"), "jit_temp_suffix": False,
                        "jit_cleanup": False,
                        "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS),
                                        "directory": directory + os.sep, "cleanup": False,
                                        "verbose": False}}
             started = time.perf_counter()
-            solver = ca.nlpsol("motion_planner", plugin, nlp, options)
+            solver = ca.nlpsol(name, plugin, nlp, options)
             log.info("planner (%s) compiled with %s in %.1f s", plugin, compiler,
                      time.perf_counter() - started)
             return solver
@@ -416,27 +542,33 @@ class MotionPlanner:
     def node_positions(self, start_s_m: float) -> np.ndarray:
         return start_s_m + self.params.ds_m * np.arange(self.params.n_intervals + 1)
 
-    def initial_guess(self, start_state: np.ndarray, emin: np.ndarray, emax: np.ndarray
-                      ) -> np.ndarray:
+    def initial_guess(self, start_state: np.ndarray, emin: np.ndarray, emax: np.ndarray,
+                      nlp: _Nlp | None = None) -> np.ndarray:
         """Initialisation (13): w_i = v_s^2, e_i mid-way between the bounds, the rest 0."""
-        z = np.zeros(self._nz)
-        z[self._ix[:, 0]] = 0.5 * (emin + emax)
-        z[self._ix[:, 2]] = max(start_state[2], self.params.w_min_m2ps2)
-        z[self._ix[0]] = start_state
-        z[self._imu] = self.params.mu_hat - self._mu_offset
+        nlp = nlp or self._hard
+        z = np.zeros(nlp.nz)
+        z[nlp.ix[:, 0]] = 0.5 * (emin + emax)
+        z[nlp.ix[:, 2]] = max(start_state[2], self.params.w_min_m2ps2)
+        z[nlp.ix[0]] = start_state
+        z[nlp.imu] = self.params.mu_hat - self._mu_offset
         return z
 
-    def _shifted(self, previous: Plan, start_s_m: float, vector: np.ndarray) -> np.ndarray:
+    def _shifted(self, previous: Plan, start_s_m: float, vector: np.ndarray,
+                 nlp: _Nlp | None = None) -> np.ndarray:
         """A previous solution (primal or multipliers of z) moved onto the new node grid."""
+        nlp = nlp or self._hard
         old_s = previous.s_nodes
         new_s = self.node_positions(start_s_m)
         out = np.array(vector, dtype=float)
-        for j in range(self._ix_all.shape[1]):
-            out[self._ix_all[:, j]] = np.interp(new_s, old_s, vector[self._ix_all[:, j]])
+        for j in range(nlp.ix_all.shape[1]):
+            out[nlp.ix_all[:, j]] = np.interp(new_s, old_s, vector[nlp.ix_all[:, j]])
         mid_old = old_s[:-1]
         mid_new = new_s[:-1]
         for j in range(N_U):
-            out[self._iu[:, j]] = np.interp(mid_new, mid_old, vector[self._iu[:, j]])
+            out[nlp.iu[:, j]] = np.interp(mid_new, mid_old, vector[nlp.iu[:, j]])
+        if nlp.islack is not None:
+            for j in range(2):
+                out[nlp.islack[:, j]] = np.interp(new_s, old_s, vector[nlp.islack[:, j]])
         return out
 
     def _shifted_g(self, previous: Plan, start_s_m: float) -> np.ndarray:
@@ -450,70 +582,129 @@ class MotionPlanner:
             out[:, j] = np.interp(new_mid, old_mid, lam[:, j])
         return out.ravel()
 
+    def _primal_from_plan(self, nlp: _Nlp, previous: Plan, start_s_m: float) -> np.ndarray:
+        """A previous plan of the other layout (paper <-> best effort) as a primal guess."""
+        new_s = self.node_positions(start_s_m)
+        z = np.zeros(nlp.nz)
+        for j, values in enumerate((previous.e, previous.sigma, previous.w)):
+            z[nlp.ix[:, j]] = np.interp(new_s, previous.s_nodes, values)
+        for j, values in enumerate((previous.av, previous.a_perp)):
+            z[nlp.iu[:, j]] = np.interp(new_s[:-1], previous.s_nodes[:-1], values)
+        z[nlp.imu] = previous.mu - self._mu_offset
+        return z
+
+    def start_violation_m(self, start_state: np.ndarray, kappa: np.ndarray, emin: np.ndarray,
+                          emax: np.ndarray) -> float:
+        """How far the start puts e outside (12c): at node 0, or at node 1, which forward Euler
+        (12b) fixes from the start alone, e_1 = e_0 + ds (1 - kappa_0 e_0) tan(sigma_0). A
+        positive value: (12) has no solution, whatever mu. inf: |sigma_0| >= pi/2, where the
+        particle model (8) is undefined."""
+        e0, sigma0 = float(start_state[0]), float(start_state[1])
+        if abs(sigma0) >= math.pi / 2:
+            return math.inf
+        e1 = e0 + self.params.ds_m * (1.0 - float(kappa[0]) * e0) * math.tan(sigma0)
+        return max(0.0, float(emin[0]) - e0, e0 - float(emax[0]), float(emin[1]) - e1,
+                   e1 - float(emax[1]))
+
     def solve(self, start_s_m: float, start_state: np.ndarray, kappa: np.ndarray,
-              emin: np.ndarray, emax: np.ndarray, previous: Plan | None = None) -> Plan:
+              emin: np.ndarray, emax: np.ndarray, previous: Plan | None = None,
+              best_effort: bool | None = None) -> Plan:
         """Solve (12) from ``start_state`` = [e, sigma, w] at ``start_s_m``; ``kappa``, ``emin``,
-        ``emax`` at the N + 1 nodes. Warm-started from ``previous`` when given and allowed."""
+        ``emax`` at the N + 1 nodes. Warm-started from ``previous`` when given and allowed.
+        With ``SolverSettings.best_effort`` and a start that already violates (12c)
+        (``start_violation_m``), the best-effort problem is solved instead (``Plan.best_effort``);
+        ``best_effort`` True/False chooses the problem regardless of the start."""
         p = self.params
-        n = p.n_intervals
         start_state = np.asarray(start_state, dtype=float).copy()
         start_state[2] = max(start_state[2], p.w_min_m2ps2)
-        lbx = np.full(self._nz, -np.inf)
-        ubx = np.full(self._nz, np.inf)
-        lbx[self._ix[:, 0]] = emin                                              # (12c)
-        ubx[self._ix[:, 0]] = emax
-        lbx[self._ix[:, 1]] = p.sigma_min_rad                                   # (12g)
-        ubx[self._ix[:, 1]] = p.sigma_max_rad
-        lbx[self._ix[:, 2]] = p.w_min_m2ps2
-        ubx[self._iu[:, 0]] = 0.0                                               # (12f) av <= 0
-        lbx[self._imu] = -self._mu_offset                                       # mu >= 0
-        lbx[self._ix[0]] = start_state                                          # (12b) x_0 = x_s
-        ubx[self._ix[0]] = start_state
+        if best_effort is None:
+            soft = self._soft is not None and \
+                self.start_violation_m(start_state, kappa, emin, emax) > 0.0
+        elif best_effort and self._soft is None:
+            raise ValueError("best_effort=True needs SolverSettings(best_effort=True)")
+        else:
+            soft = best_effort
+        nlp = self._soft if soft else self._hard
+        lbx = np.full(nlp.nz, -np.inf)
+        ubx = np.full(nlp.nz, np.inf)
+        if not soft:
+            lbx[nlp.ix[:, 0]] = emin                                            # (12c)
+            ubx[nlp.ix[:, 0]] = emax
+        lbx[nlp.ix[:, 1]] = p.sigma_min_rad                                     # (12g)
+        ubx[nlp.ix[:, 1]] = p.sigma_max_rad
+        lbx[nlp.ix[:, 2]] = p.w_min_m2ps2
+        ubx[nlp.iu[:, 0]] = 0.0                                                 # (12f) av <= 0
+        lbx[nlp.imu] = -self._mu_offset                                         # mu >= 0
+        if soft:
+            lbx[nlp.islack] = 0.0                                               # sl, sh >= 0
+            if nlp.iu_slack is not None:
+                lbx[nlp.iu_slack] = 0.0
+        lbx[nlp.ix[0]] = start_state                                            # (12b) x_0 = x_s
+        ubx[nlp.ix[0]] = start_state
         # the start node is fixed: its e may lie outside [emin, emax] only if the car already is
-        lbx[self._ix[0, 0]] = ubx[self._ix[0, 0]] = start_state[0]
+        lbx[nlp.ix[0, 0]] = ubx[nlp.ix[0, 0]] = start_state[0]
 
-        args = {"lbx": lbx, "ubx": ubx, "lbg": self._lbg, "ubg": self._ubg,
+        args = {"lbx": lbx, "ubx": ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
                 "p": np.concatenate([start_state, kappa, emin, emax])}
         warm = previous is not None and previous.primal is not None and self.settings.warm_start
-        if warm:
-            x0 = self._shifted(previous, start_s_m, previous.primal)
-            x0[self._ix[0]] = start_state
+        if warm and previous.best_effort == soft:
+            x0 = self._shifted(previous, start_s_m, previous.primal, nlp)
+            x0[nlp.ix[0]] = start_state
             args["x0"] = np.clip(x0, lbx, ubx)
-            if previous.lam_x is not None and not self._mu_per_stage:
+            if previous.lam_x is not None and not self._mu_per_stage and not soft:
                 args["lam_x0"] = self._shifted(previous, start_s_m, previous.lam_x)
                 args["lam_g0"] = self._shifted_g(previous, start_s_m)
+        elif warm:
+            x0 = self._primal_from_plan(nlp, previous, start_s_m)
+            x0[nlp.ix[0]] = start_state
+            args["x0"] = np.clip(x0, lbx, ubx)
         else:
-            args["x0"] = self.initial_guess(start_state, emin, emax)
+            args["x0"] = self.initial_guess(start_state, emin, emax, nlp)
+        if soft:  # slacks consistent with the guess
+            x0 = args["x0"]
+            e_guess = x0[nlp.ix[:, 0]]
+            x0[nlp.islack[:, 0]] = np.maximum(emin - e_guess, 0.0)
+            x0[nlp.islack[:, 1]] = np.maximum(e_guess - emax, 0.0)
+            if nlp.iu_slack is not None:
+                x0[nlp.iu_slack] = x0[nlp.islack[1:]]
+            args["x0"] = np.clip(x0, lbx, ubx)
 
         sol, z, status, success, violation, iterations, solve_s = self._attempt(
-            self.solver, args, lbx, ubx, self._first_max_iter)
+            nlp.solver, args, lbx, ubx, self._first_max_iter, nlp)
         attempts = 1
-        if not success and self._rescue_solver is not None:
+        if not success and nlp.rescue_solver is not None:
             log.info("plan at s=%.2f: fatrop stopped after %d iterations (%s); rescue with "
                      "mu_init %g", start_s_m, iterations, status, self.settings.rescue_mu_init)
             first_iterations, first_s = iterations, solve_s
             sol, z, status, success, violation, iterations, solve_s = self._attempt(
-                self._rescue_solver, args, lbx, ubx, self.settings.max_iter)
+                nlp.rescue_solver, args, lbx, ubx, self.settings.max_iter, nlp)
             iterations += first_iterations
             solve_s += first_s
             attempts = 2
+        e = z[nlp.ix[:, 0]]
+        bound_violation = float(np.max(np.maximum(np.maximum(emin - e, e - emax), 0.0)[1:],
+                                       initial=0.0)) if soft else 0.0
         plan = Plan(
             plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
-            e=z[self._ix[:, 0]], sigma=z[self._ix[:, 1]], w=z[self._ix[:, 2]],
-            av=z[self._iu[:, 0]], a_perp=z[self._iu[:, 1]],
-            mu=float(z[self._imu[0]]) + self._mu_offset,
-            objective=float(sol["f"]) / self._objective_scale, status=status, success=success,
+            e=e, sigma=z[nlp.ix[:, 1]], w=z[nlp.ix[:, 2]],
+            av=z[nlp.iu[:, 0]], a_perp=z[nlp.iu[:, 1]],
+            mu=float(z[nlp.imu[0]]) + self._mu_offset,
+            objective=float(sol["f"]) / nlp.objective_scale, status=status, success=success,
             iterations=iterations, solve_s=solve_s, max_violation=violation,
             attempts=attempts,
-            start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax), primal=z,
-            lam_x=np.asarray(sol["lam_x"]).ravel(), lam_g=np.asarray(sol["lam_g"]).ravel())
+            start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax),
+            kappa=np.asarray(kappa), best_effort=soft, bound_violation_m=bound_violation,
+            primal=z, lam_x=np.asarray(sol["lam_x"]).ravel(),
+            lam_g=np.asarray(sol["lam_g"]).ravel())
         self._next_id += 1
-        log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f", plan.plan_id, start_s_m,
-                  status, solve_s * 1e3, plan.iterations, plan.mu)
+        log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f%s", plan.plan_id, start_s_m,
+                  status, solve_s * 1e3, plan.iterations, plan.mu,
+                  f", best effort: (12c) violated by {bound_violation:.3f} m" if soft else "")
         return plan
 
     def _attempt(self, solver: ca.Function, args: dict, lbx: np.ndarray, ubx: np.ndarray,
-                 max_iter: int):
+                 max_iter: int, nlp: _Nlp | None = None):
+        nlp = nlp or self._hard
         t0 = time.perf_counter()
         sol = solver(**args)
         solve_s = time.perf_counter() - t0
@@ -521,8 +712,8 @@ class MotionPlanner:
         z = np.asarray(sol["x"]).ravel()
         status = str(stats.get("return_status", "unknown"))
         g = np.asarray(sol["g"]).ravel()
-        violation = max(float(np.max(np.maximum(self._lbg - g, 0.0), initial=0.0)),
-                        float(np.max(np.maximum(g - self._ubg, 0.0), initial=0.0)),
+        violation = max(float(np.max(np.maximum(nlp.lbg - g, 0.0), initial=0.0)),
+                        float(np.max(np.maximum(g - nlp.ubg, 0.0), initial=0.0)),
                         float(np.max(np.maximum(lbx - z, 0.0), initial=0.0)),
                         float(np.max(np.maximum(z - ubx, 0.0), initial=0.0)))
         success = bool(stats.get("success", False))

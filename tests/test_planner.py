@@ -147,3 +147,76 @@ def test_the_friction_slack_solved_as_its_offset_converges_where_mu_itself_stall
     assert offset.iterations < 150
     assert offset.objective == pytest.approx(stalled.objective, rel=1e-8)
     assert offset.mu == pytest.approx(stalled.mu, abs=1e-9)
+
+
+def paper_objective(plan) -> float:
+    """(12a) of a plan's values (the paper's objective, whichever problem was solved)."""
+    left = np.maximum(plan.e - plan.emax + P.e_margin_m, 0.0)
+    right = np.maximum(plan.emin - plan.e + P.e_margin_m, 0.0)
+    return float(np.sum(plan.w + P.c_e * left**2 + P.c_e * right**2)
+                 + P.c_mu * (plan.mu - P.mu_hat) ** 2)
+
+
+def test_the_start_violation_counts_node_0_and_the_node_1_that_euler_fixes():
+    from ecu.planner import SolverSettings
+    planner = MotionPlanner(settings=SolverSettings(best_effort=False))
+    n = P.n_intervals
+    kappa, emin, emax = np.zeros(n + 1), np.full(n + 1, -2.5), np.full(n + 1, 2.5)
+    assert planner.start_violation_m(np.array([2.4, 0.0, 400.0]), kappa, emin, emax) == 0.0
+    # node 1: 2.4 + 0.6 tan(0.3) = 2.586, 0.086 m past the left edge
+    assert planner.start_violation_m(np.array([2.4, 0.3, 400.0]), kappa, emin, emax) == \
+        pytest.approx(2.4 + P.ds_m * np.tan(0.3) - 2.5)
+    assert planner.start_violation_m(np.array([-2.7, 0.0, 400.0]), kappa, emin, emax) == \
+        pytest.approx(0.2)
+    assert planner.start_violation_m(np.array([0.0, 1.6, 400.0]), kappa, emin, emax) == np.inf
+
+
+@pytest.mark.parametrize("backend", ["ipopt", "ipopt-tuned", "fatrop"])
+def test_the_best_effort_problem_is_exact_where_the_papers_has_a_solution(backend):
+    """(12c) softened with an L1 penalty: from starts within the bounds the same plans as
+    (12), with zero violation (the paper's plans keep their bounds inactive, so any positive
+    weight is exact; IPOPT solves it unscaled, as it does (12))."""
+    from ecu.planner import SolverSettings
+    planner = MotionPlanner(settings=SolverSettings(backend=backend))
+    state, previous = np.array([0.0, 0.0, 24.0**2]), {True: None, False: None}
+    for start_s in (2.0, 4.0):
+        plans = {}
+        for soft in (False, True):
+            nodes = planner.node_positions(start_s)
+            kappa, emin, emax = drivable_bounds(STRAIGHT, MOOSE, nodes, 0.0)
+            plans[soft] = planner.solve(start_s, state, kappa, emin, emax,
+                                        previous=previous[soft], best_effort=soft)
+            previous[soft] = plans[soft]
+        hard, soft = plans[False], plans[True]
+        assert not hard.best_effort and soft.best_effort
+        assert plan_is_usable(hard) and plan_is_usable(soft)
+        assert soft.bound_violation_m <= 1e-6
+        rel = 1e-6 if backend != "fatrop" else 1e-4  # fatrop's best effort: tol_acceptable 1e-4
+        assert paper_objective(soft) == pytest.approx(paper_objective(hard), rel=rel)
+        assert soft.mu == pytest.approx(hard.mu, abs=1e-6)
+        state = predict_start_state(P, hard, STRAIGHT.kappa_at, start_s, hard.start_state,
+                                    start_s + 2.0)
+
+
+@pytest.mark.parametrize("backend", ["ipopt", "ipopt-tuned", "fatrop"])
+def test_a_start_inside_the_obstacle_gets_a_best_effort_plan_instead_of_infeasible(backend):
+    """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m: the plan for s = 16 m
+    starts at e = 1.41 m, inside the obstacle's span. (12) has no solution (node 1 is fixed at
+    1.53 m); the best-effort plan violates (12c) only there and by no more, at mu_hat."""
+    from ecu.planner import SolverSettings
+    road = RoadKnowledge((0.0,), (0.0,), 3.0, -3.0)
+    obstacle = ObstacleKnowledge(16.0, 18.0, 1.6, 0.0, 0.0)
+    planner = MotionPlanner(settings=SolverSettings(backend=backend))
+    state = np.array([1.4142, 0.1965, 327.78])
+    kappa, emin, emax = drivable_bounds(road, obstacle, planner.node_positions(16.0), 0.0)
+    e1 = state[0] + P.ds_m * np.tan(state[1])
+    assert planner.start_violation_m(state, kappa, emin, emax) == pytest.approx(1.6 - state[0])
+    paper = planner.solve(16.0, state, kappa, emin, emax, best_effort=False)
+    assert not plan_is_usable(paper)
+    plan = planner.solve(16.0, state, kappa, emin, emax)
+    assert plan.best_effort and plan_is_usable(plan)
+    outside = np.maximum(emin - plan.e, plan.e - emax)
+    assert np.flatnonzero(outside > 1e-6).tolist() == [0, 1]
+    assert plan.bound_violation_m == pytest.approx(1.6 - e1, abs=1e-6)
+    assert plan.mu == pytest.approx(P.mu_hat, abs=1e-3)
+    assert np.all(plan.av <= 1e-6)
