@@ -131,6 +131,7 @@ def run_closed_loop(scenario: Scenario, settings: ControllerSettings = Controlle
         "scenario": scenario.name, "mode": "in-process", "interface": "none", "channel": "none",
         **world.judge.result(),
         "plans": plans_summary(controller.records),
+        "safety": controller.safety_summary(),
         "sim_time_s": world.time_s, "wall_time_s": time.perf_counter() - wall_start,
         "end_reason": world.end_reason or "max_ticks",
     }

@@ -34,6 +34,8 @@ from .constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
 from .follower import FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step
 from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan,
                       predict_start_state)
+from .safety import (FallbackParams, PlanMonitorParams, fallback_reference, plan_departure,
+                     velocity_angle, violation_beyond_start)
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +90,26 @@ class ControllerSettings:
     ``aeb``: the baseline every new car has, straight-line braking at the friction limit from
     detection through the same follower (av = -mu_hat g, a_perp = 0: theta_s = 180 deg, step
     10's brake torques), never planning and never steering (steering rate 0)."""
+    safety_net: bool = True
+    """``paper`` only, beyond the paper (``ecu/safety.py``): a solved plan is used only while
+    the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked every step
+    and when the plan becomes active); without one (dropped, or past the end of the last
+    plan) the follower gets the fallback's reference, which brakes at the friction limit and
+    steers to hold the road until a new plan that the car is on becomes active, or the car
+    stops. The paper's four runs never leave their plans: unchanged. False: the paper's
+    schedule alone (a failed plan leaves the previous one in use; past its end, braking along
+    the path)."""
+    monitor: PlanMonitorParams = PlanMonitorParams()
+    """With ``safety_net``: when the car has left its plan."""
+    best_effort_plans: str = "start_only"
+    """Which best-effort plans (the start already outside (12c), ``Plan.best_effort``) become
+    active: ``start_only``: those inside (12c) from node 2 on, where the start forces nothing
+    (a start in the obstacle's span that the plan leaves at once); ``all``; ``none`` (the
+    previous plan stays, as for a failed plan). Off the road the fallback (which never brakes
+    less than ``FallbackParams.min_braking_share``) returns sooner than best-effort plans at
+    mu_hat, which the car, lagging their lateral acceleration, follows further out."""
+    fallback: FallbackParams = FallbackParams()
+    """With ``safety_net``: the road-holding braking reference without a plan."""
 
 
 @dataclass
@@ -107,6 +129,20 @@ class PlanRecord:
     budget_ms: float
     missed: bool
     used: bool = False
+
+
+@dataclass
+class SafetyEvent:
+    """The safety net acted: a plan dropped or refused, or the fallback engaged."""
+
+    time_s: float
+    s_m: float
+    kind: str
+    """``plan_left`` (the car left the active plan), ``not_on_new_plan`` (a new plan refused
+    at its start), ``past_last_plan`` (past the end of the last plan), ``off_road`` (off the
+    road while braking along the path), ``plan_resumed``."""
+    plan_id: int
+    reason: str
 
 
 @dataclass
@@ -210,6 +246,11 @@ class Controller:
             self._executor.submit(lambda: None).result()  # the thread exists before the clock
         self.last_output: FollowerOutput | None = None
         self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        # the safety net (ControllerSettings.safety_net)
+        self.safety_events: list[SafetyEvent] = []
+        self._fallback_reason: str | None = None
+        self._active_since_s = 0.0
+        self._now = (0.0, 0.0, 0.0, 0.0, 0.0)  # time, s, e, sigma, speed of this step
 
     def close(self) -> None:
         if self._executor is not None:
@@ -315,8 +356,13 @@ class Controller:
         usable = plan_is_usable(plan)
         missed = late or plan.solve_s > pending.budget_s
         self._last_solved = plan if usable else self._last_solved
+        if usable and plan.best_effort:
+            usable = self._best_effort_acceptable(plan)
+        if usable and self.settings.safety_net:
+            usable = self._car_on_new_plan(plan)
         if usable:
             self.active = plan
+            self._active_since_s = self._now[0]
             if self.first_plan is None:
                 self.first_plan = plan
             self.plans.append(plan)
@@ -331,12 +377,126 @@ class Controller:
         if plan_is_usable(plan):
             self._last_solved = plan
 
+    # -- the safety net (ControllerSettings.safety_net) ---------------------------------------
+    @property
+    def in_fallback(self) -> bool:
+        """The fallback steers and brakes: no plan the car is on."""
+        return self._fallback_reason is not None
+
+    def _safety_event(self, kind: str, plan_id: int, reason: str) -> None:
+        time_s, s = self._now[0], self._now[1]
+        self.safety_events.append(SafetyEvent(time_s, s, kind, plan_id, reason))
+        log.info("safety net at s=%.2f m, t=%.3f s: %s (plan %d): %s", s, time_s, kind, plan_id,
+                 reason)
+
+    def _departure(self, plan: Plan, elapsed_s: float) -> str | None:
+        _, s, e, sigma, speed = self._now
+        return plan_departure(self.settings.monitor, plan, s, e, sigma, speed, elapsed_s)
+
+    def _best_effort_acceptable(self, plan: Plan) -> bool:
+        policy = self.settings.best_effort_plans
+        if policy not in ("start_only", "all", "none"):
+            raise ValueError(f"best_effort_plans {policy!r}: expected 'start_only', 'all' or "
+                             "'none'")
+        if policy == "start_only":
+            beyond = violation_beyond_start(plan)
+            if beyond > self.settings.monitor.bound_tolerance_m:
+                log.info("best-effort plan %d at s=%.1f not used: (12c) violated by %.2f m "
+                         "beyond what its start forces", plan.plan_id, plan.start_s_m, beyond)
+                return False
+        return policy != "none"
+
+    def _car_on_new_plan(self, plan: Plan) -> bool:
+        """A new plan becomes active only if the car is on it at its start."""
+        reason = self._departure(plan, 0.0)
+        if reason is None:
+            if self._fallback_reason is not None:
+                self._safety_event("plan_resumed", plan.plan_id, "the car is on the new plan")
+                self._fallback_reason = None
+            return True
+        self._safety_event("not_on_new_plan", plan.plan_id, reason)
+        return False
+
+    def _without_plan(self) -> bool:
+        """Drop the active solved plan once the car has left it or passed its end, and the
+        straight braking of detection once no plan has become active where a late first plan
+        would still have been taken (two replanning distances); True while there is no plan
+        to follow (the fallback's turn)."""
+        plan = self.active
+        if self._fallback_reason is None and plan is not None:
+            time_s, s = self._now[0], self._now[1]
+            kind = reason = None
+            if plan.plan_id > 0 and s > plan.end_s_m:
+                kind, reason = "past_last_plan", f"past the plan's end at {plan.end_s_m:.1f} m"
+            elif plan.plan_id > 0:
+                kind, reason = "plan_left", self._departure(plan, time_s - self._active_since_s)
+            elif plan.status == "braking" and \
+                    s > plan.start_s_m + 2 * self.settings.planner.replan_distance_m:
+                kind, reason = "past_last_plan", f"no plan since the braking from " \
+                    f"{plan.start_s_m:.1f} m"
+            elif self.road is not None:  # braking along the path (detection, hand-over)
+                kind, reason = "off_road", self._braking_leaves_road()
+            if reason is not None:
+                self._safety_event(kind, plan.plan_id, reason)
+                self._fallback_reason = reason
+                self.active = None
+        return self._fallback_reason is not None
+
+    def _braking_leaves_road(self) -> str | None:
+        """Braking along the path (theta_s = 180 deg) slows the car along the road only: its
+        lateral speed v sin(sigma) stays until it stops, after v^2 sin(sigma) cos(sigma) /
+        (mu_hat g) more of e. Why the car would leave the road that way (None: it stays on)."""
+        _, _, e, sigma, speed = self._now
+        p = self.settings.planner
+        drift = speed**2 * math.sin(sigma) * math.cos(sigma) / (p.mu_hat * p.gravity_mps2)
+        ahead = e + drift
+        tol = self.settings.monitor.bound_tolerance_m
+        if max(self.road.emin_m - e, e - self.road.emax_m) > tol:
+            return f"e {e:.2f} m off the road while braking along the path"
+        if max(self.road.emin_m - ahead, ahead - self.road.emax_m) > tol:
+            return (f"braking along the path would stop at e {ahead:.2f} m, off the road "
+                    f"(sigma {math.degrees(sigma):.0f} deg at {speed:.1f} m/s)")
+        return None
+
+    def _fallback_reference(self, time_s: float) -> tuple[float, float, float]:
+        """The fallback's (av, a_perp, sigma) from the road and obstacle as known now: the
+        lateral target lies inside the drivable area over the next ``lookahead_s`` of travel
+        (the road's own width where the obstacle leaves no room)."""
+        _, s, e, sigma, speed = self._now
+        fb = self.settings.fallback
+        if self.road is None:
+            return fallback_reference(fb, self.settings.planner, e, sigma, speed, 0.0,
+                                      -math.inf, math.inf)
+        ahead = s + np.linspace(0.0, max(1.0, speed * fb.lookahead_s), 6)
+        _, emin, emax = drivable_bounds(self.road, self.obstacle, ahead, time_s)
+        low, high = float(np.max(emin)), float(np.min(emax))
+        if low >= high:
+            low, high = self.road.emin_m, self.road.emax_m
+        return fallback_reference(fb, self.settings.planner, e, sigma, speed,
+                                  self.road.kappa_at(s), low, high)
+
+    def safety_summary(self) -> dict:
+        """The safety net's part of a run summary."""
+        events = self.safety_events
+        first = next((ev for ev in events
+                      if ev.kind in ("plan_left", "past_last_plan", "off_road")), None)
+        return {
+            "plans_left": sum(1 for ev in events if ev.kind == "plan_left"),
+            "plans_refused": sum(1 for ev in events if ev.kind == "not_on_new_plan"),
+            "fallback_engaged": first is not None,
+            "fallback_first": None if first is None else
+            {"time_s": first.time_s, "s_m": first.s_m, "kind": first.kind,
+             "plan_id": first.plan_id, "reason": first.reason},
+            "in_fallback_at_end": self.in_fallback,
+        }
+
     # -- the 1 kHz step ------------------------------------------------------------------------
     def step(self, time_ns: int, s: float, e: float, meas: Measurement, dt_s: float
              ) -> FollowerOutput:
         time_s = time_ns * 1e-9
         speed = math.hypot(meas.vx, meas.vy)
         p = self.settings.planner
+        self._now = (time_s, s, e, velocity_angle(meas.dpsi, meas.vx, meas.vy), speed)
         aeb = self.settings.kind == "aeb"
         if aeb and self.obstacle is not None and self.active is None:
             self.active = braking_plan(s, speed, p, plan_id=0, status="aeb_braking")
@@ -355,12 +515,15 @@ class Controller:
                     self._deferred_trigger = trigger
                 else:
                     self._trigger(*trigger)
-        plan = self.active
-        if plan is None or s > plan.end_s_m:
-            plan = braking_plan(s, speed, p, status="braking")
-            if self.active is not None:
-                self.active = plan
-        av, a_perp, sigma_ref = plan.reference_at(s)
+        if self.settings.safety_net and not aeb and self._without_plan():
+            av, a_perp, sigma_ref = self._fallback_reference(time_s)
+        else:
+            plan = self.active
+            if plan is None or s > plan.end_s_m:
+                plan = braking_plan(s, speed, p, status="braking")
+                if self.active is not None:
+                    self.active = plan
+            av, a_perp, sigma_ref = plan.reference_at(s)
         self.last_reference = (av, a_perp, sigma_ref)
         out = follower_step(self.settings.follower, self.follower_state, meas, av, a_perp,
                             sigma_ref, dt_s)

@@ -22,6 +22,9 @@ class Judge:
       ``final_speed_kmh``, ``max_body_slip_deg`` (body slip atan2(vy, vx), counted while the
       car is faster than ``body_slip_min_speed_mps``: near standstill the angle of a tiny velocity
       vector says nothing about stability).
+    - ``off_road_distance_m``, ``off_road_time_s``: the distance driven (speed integrated over
+      the ticks) and the time spent with the centre of mass outside the road's edges [-w, w];
+      ``max_past_edge_m``: how far past an edge it got (0 on the road).
     """
 
     scenario: Scenario
@@ -36,7 +39,11 @@ class Judge:
     off_road: bool = False
     samples: int = 0
     body_slip_min_speed_mps: float = 5.0
+    off_road_distance_m: float = 0.0
+    off_road_time_s: float = 0.0
+    max_past_edge_m: float = 0.0
     _previous: tuple[float, float] | None = None  # (s, speed) of the previous tick
+    _previous_time_s: float | None = None
 
     def observe(self, time_s: float, s_m: float, e_m: float, vx_mps: float, vy_mps: float) -> None:
         scenario = self.scenario
@@ -62,6 +69,14 @@ class Judge:
             self.off_road = True
         self.min_road_clearance_m = min(self.min_road_clearance_m, e_m - emin, emax - e_m)
         self.max_abs_e_m = max(self.max_abs_e_m, abs(e_m))
+        past_edge = abs(e_m) - scenario.road_half_width_m
+        if past_edge > 0.0:
+            self.max_past_edge_m = max(self.max_past_edge_m, past_edge)
+            if self._previous_time_s is not None:
+                dt = time_s - self._previous_time_s
+                self.off_road_time_s += dt
+                self.off_road_distance_m += dt * 0.5 * (speed + self._previous[1])
+        self._previous_time_s = time_s
         if speed > self.body_slip_min_speed_mps:
             self.max_body_slip_deg = max(self.max_body_slip_deg,
                                          abs(math.degrees(math.atan2(vy_mps, vx_mps))))
@@ -83,4 +98,7 @@ class Judge:
             "off_road": bool(self.off_road),
             "final_speed_kmh": float(self.final_speed_kmh),
             "max_body_slip_deg": float(self.max_body_slip_deg),
+            "off_road_distance_m": float(self.off_road_distance_m),
+            "off_road_time_s": float(self.off_road_time_s),
+            "max_past_edge_m": float(self.max_past_edge_m),
         }

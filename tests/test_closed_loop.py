@@ -28,11 +28,43 @@ def test_avoids_the_moose_and_stays_on_the_road(runs, name):
     assert summary["max_abs_e_m"] <= BUILTIN_SCENARIOS[name].road_half_width_m
     assert summary["plans"]["count"] >= 15
     assert summary["plans"]["failed"] <= 2
+    # the safety net never acts, no plan needed the best-effort problem
+    assert runs[name].controller.safety_events == []
+    assert not summary["safety"]["fallback_engaged"]
+    assert not any(plan.best_effort for plan in runs[name].controller.plans)
+    assert summary["off_road_distance_m"] == 0.0 and summary["max_past_edge_m"] == 0.0
+
+
+@pytest.mark.parametrize("name", list(BUILTIN_SCENARIOS))
+def test_the_safety_net_and_the_best_effort_problem_leave_the_papers_runs_unchanged(runs, name):
+    """The default controller against the paper's schedule alone (no plan monitor, no
+    fallback, no best-effort problem): the same plans, the same run to the bit."""
+    from ecu.controller import ControllerSettings
+    from ecu.planner import SolverSettings
+    paper = run_closed_loop(BUILTIN_SCENARIOS[name], ControllerSettings(
+        safety_net=False, solver=SolverSettings(best_effort=False)))
+    ours, theirs = runs[name].trace.columns(), paper.trace.columns()
+    assert len(ours["tick"]) == len(theirs["tick"])
+    for column in ("s", "e", "vx", "vy", "steer_rate", "T_1", "T_4", "av_ref", "a_perp_ref",
+                   "plan_id"):
+        np.testing.assert_array_equal(ours[column], theirs[column], err_msg=column)
+    def plans(result):
+        return [(r.plan_id, r.start_s_m, r.status, r.objective) for r in result.controller.records]
+    assert plans(runs[name]) == plans(paper)
 
 
 @pytest.mark.parametrize("name", sorted(PAPER_KMH))
 def test_speed_at_the_obstacle_is_the_papers(runs, name):
     assert runs[name].summary["v_at_obstacle_kmh"] == pytest.approx(PAPER_KMH[name], abs=3.0)
+
+
+README_KMH = {"straight": 63.4, "left": 71.2, "right": 62.1, "moving": 64.3}
+
+
+@pytest.mark.parametrize("name", list(BUILTIN_SCENARIOS))
+def test_speed_at_the_obstacle_is_the_readmes_to_0_1_kmh(runs, name):
+    """The reproduction's own numbers (README): unchanged by what came after."""
+    assert runs[name].summary["v_at_obstacle_kmh"] == pytest.approx(README_KMH[name], abs=0.1)
 
 
 def test_the_moving_moose_lets_the_car_brake_harder(runs):

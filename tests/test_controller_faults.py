@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from bus_tools.closed_loop import run_closed_loop
-from ecu.controller import Controller
+from ecu.controller import Controller, ControllerSettings
 from ecu.planner import MotionPlanner
 from plant.scenario import BUILTIN_SCENARIOS
 
@@ -31,8 +31,10 @@ class FailingAfter(MotionPlanner):
 
 
 def test_failed_plans_keep_the_previous_plan_then_the_car_brakes_straight():
+    """The paper's schedule (the safety net off: with it, past the last plan's end the
+    fallback brakes and holds the road, tests/test_safety.py)."""
     planner = FailingAfter(4)
-    controller = Controller(planner=planner)
+    controller = Controller(ControllerSettings(safety_net=False), planner=planner)
     result = run_closed_loop(BUILTIN_SCENARIOS["straight"], controller=controller)
     records = controller.records
     used = [r for r in records if r.used]

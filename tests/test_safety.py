@@ -1,0 +1,221 @@
+"""The safety net around the paper's controller: a plan is used only while the car is on it,
+the fallback brakes and holds the road without one, and the judge counts the time and distance
+off the road. Pure functions first, then closed-loop runs of the cases that ran away."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from bus_tools.closed_loop import run_closed_loop
+from ecu.controller import Controller, ControllerSettings
+from ecu.planner import MotionPlanner, Plan, PlannerParams, SolverSettings
+from ecu.safety import (FallbackParams, PlanMonitorParams, fallback_reference, fallback_target,
+                        plan_departure)
+from plant.judge import Judge
+from plant.scenario import BUILTIN_SCENARIOS, CurvatureSegment, Obstacle, Scenario
+
+P = PlannerParams()
+MONITOR = PlanMonitorParams()
+FALLBACK = FallbackParams()
+MU_G = P.mu_hat * P.gravity_mps2
+
+
+def straight_plan(v0: float = 20.0, e0: float = 0.0, start_s: float = 10.0) -> Plan:
+    """A solved-looking plan: straight along e = e0, braking at mu_hat g, inside +-2.5 m."""
+    n = P.n_intervals
+    s = start_s + P.ds_m * np.arange(n + 1)
+    w = np.maximum(v0**2 - 2 * MU_G * (s - start_s), P.w_min_m2ps2)
+    return Plan(plan_id=3, start_s_m=start_s, s_nodes=s, e=np.full(n + 1, e0),
+                sigma=np.zeros(n + 1), w=w, av=np.full(n, -MU_G), a_perp=np.zeros(n),
+                mu=P.mu_hat, objective=0.0, status="Solve_Succeeded", success=True,
+                iterations=10, solve_s=0.01, emin=np.full(n + 1, -2.5),
+                emax=np.full(n + 1, 2.5), kappa=np.zeros(n + 1))
+
+
+def case(speed_kmh, obstacle_from_m, edge_m, kappa, half_width_m) -> Scenario:
+    """A cell of the issue's grid: constant curvature, a standing obstacle 2 m long."""
+    return Scenario(f"v{speed_kmh:g}-d{obstacle_from_m:g}-e{edge_m:g}-k{kappa:g}-w{half_width_m:g}",
+                    initial_speed_kmh=speed_kmh, road_half_width_m=half_width_m,
+                    curvature=(CurvatureSegment(0.0, kappa),),
+                    obstacle=Obstacle(obstacle_from_m, obstacle_from_m + 2.0, edge_m, 0.0))
+
+
+# -- the monitor ---------------------------------------------------------------------------------
+def test_a_car_on_its_plan_is_on_it():
+    plan = straight_plan()
+    s = 12.0
+    v = math.sqrt(plan.state_at(s)[2])
+    elapsed = plan.elapsed_s_at(s)
+    assert plan_departure(MONITOR, plan, s, 0.2, 0.05, v + 1.0, elapsed) is None
+
+
+@pytest.mark.parametrize("deviation, words", [
+    (dict(e=0.6), "the plan's 0.00 m"),
+    (dict(sigma=0.7), "sigma 40 deg"),
+    (dict(speed=+6.5), "speed"),
+    (dict(sigma=1.5), "outside the planner's bounds"),
+])
+def test_the_monitor_names_how_the_car_left_its_plan(deviation, words):
+    plan = straight_plan()
+    s = 12.0
+    v = math.sqrt(plan.state_at(s)[2])
+    state = dict(e=0.0, sigma=0.0, speed=v)
+    for key, value in deviation.items():
+        state[key] = state[key] + value
+    reason = plan_departure(MONITOR, plan, s, state["e"], state["sigma"], state["speed"],
+                            plan.elapsed_s_at(s))
+    assert reason is not None and words in reason
+
+
+def test_a_car_outside_the_drivable_area_has_left_a_plan_inside_it():
+    plan = straight_plan(e0=2.3)  # the plan 0.2 m inside the left edge
+    s = 12.0
+    v = math.sqrt(plan.state_at(s)[2])
+    assert plan_departure(MONITOR, plan, s, 2.52, 0.0, v, plan.elapsed_s_at(s)) is None
+    reason = plan_departure(MONITOR, plan, s, 2.6, 0.0, v, plan.elapsed_s_at(s))
+    assert reason is not None and "outside the drivable area" in reason
+
+
+def test_a_car_that_stops_advancing_in_s_falls_behind_the_schedule_and_leaves_the_plan():
+    """Turned across the road, s barely grows: the elapsed time outgrows the plan's (7)."""
+    plan = straight_plan()
+    s = 11.0
+    v = math.sqrt(plan.state_at(s)[2])
+    planned = plan.elapsed_s_at(s)
+    assert planned == pytest.approx(1.0 / 19.7, rel=0.05)  # 1 m at about 20 m/s
+    assert plan_departure(MONITOR, plan, s, 0.0, 0.0, v, planned + 0.2) is None
+    reason = plan_departure(MONITOR, plan, s, 0.0, 0.0, v, planned + 0.3)
+    assert reason is not None and "behind the plan's schedule" in reason
+
+
+# -- the fallback's reference ----------------------------------------------------------------------
+def test_on_the_road_and_along_it_the_fallback_brakes_straight_at_the_friction_limit():
+    av, a_perp, sigma = fallback_reference(FALLBACK, P, 0.3, 0.0, 20.0, 0.0, -2.5, 2.5)
+    assert av == pytest.approx(-MU_G) and a_perp == pytest.approx(0.0, abs=1e-12)
+    assert sigma == 0.0
+
+
+def test_on_a_curve_the_fallback_follows_the_road():
+    kappa, v = -0.01, 20.0  # a right turn
+    av, a_perp, _ = fallback_reference(FALLBACK, P, 0.0, 0.0, v, kappa, -2.5, 2.5)
+    assert a_perp == pytest.approx(kappa * v**2)  # the centripetal acceleration of the road
+    assert av == pytest.approx(-math.sqrt(MU_G**2 - (P.k * a_perp) ** 2))
+
+
+def test_heading_off_the_road_the_fallback_turns_back_and_still_brakes():
+    # 0.5 m past the left edge, the velocity 0.3 rad further to the left
+    av, a_perp, sigma = fallback_reference(FALLBACK, P, 3.0, 0.3, 15.0, 0.0, -2.5, 2.5)
+    assert a_perp < 0 and sigma == 0.3
+    theta = math.atan2(P.k**2 * a_perp, av)
+    assert -math.pi < theta < -math.pi / 2  # braking and turning right
+    assert av <= -FALLBACK.min_braking_share * MU_G + 1e-12
+    assert av**2 + (P.k * a_perp) ** 2 == pytest.approx(MU_G**2)  # on the friction ellipse
+    assert fallback_target(FALLBACK, 3.0, -2.5, 2.5) == 2.0
+
+
+# -- the judge -----------------------------------------------------------------------------------
+def test_the_judge_counts_the_time_and_distance_off_the_road():
+    judge = Judge(BUILTIN_SCENARIOS["straight"])
+    speed = 10.0
+    for k in range(101):  # 1 s at 10 m/s; past the left edge (2.5 m) from 0.4 s to 0.7 s
+        t = 0.01 * k
+        e = 2.5 + 0.5 * math.sin(math.pi * (t - 0.4) / 0.3) if 0.4 < t < 0.7 else 2.0
+        judge.observe(t, 30.0 + speed * t, e, speed, 0.0)
+    result = judge.result()
+    assert result["off_road"]
+    assert result["off_road_time_s"] == pytest.approx(0.28, abs=0.011)
+    assert result["off_road_distance_m"] == pytest.approx(2.8, abs=0.11)
+    assert result["max_past_edge_m"] == pytest.approx(0.5, abs=0.01)
+    on_road = Judge(BUILTIN_SCENARIOS["straight"])
+    on_road.observe(0.0, 0.0, 0.0, 10.0, 0.0)
+    on_road.observe(0.1, 1.0, 2.4, 10.0, 0.0)
+    assert on_road.result()["off_road_distance_m"] == 0.0
+    assert on_road.result()["max_past_edge_m"] == 0.0
+
+
+# -- closed loop ---------------------------------------------------------------------------------
+class FailingPlanner(MotionPlanner):
+    """Every solve fails, as a diverged IPOPT would."""
+
+    def solve(self, *args, **kwargs):
+        plan = super().solve(*args, **kwargs)
+        plan.success, plan.status, plan.max_violation = False, "Restoration_Failed", 1.0
+        return plan
+
+
+def test_without_any_plan_the_fallback_holds_a_right_curve_and_stops():
+    """Every plan fails on the paper's right turn. The paper's schedule brakes along the path
+    from detection on and leaves the road by metres; the fallback takes over once no plan has
+    come where a late first plan would still be taken (4 m), steers with the curve, never
+    leaves the road and stops."""
+    scenario = BUILTIN_SCENARIOS["right"]
+    paper = run_closed_loop(scenario, controller=Controller(
+        ControllerSettings(safety_net=False), planner=FailingPlanner())).summary
+    assert paper["max_past_edge_m"] > 5.0 and paper["off_road_distance_m"] > 5.0
+    controller = Controller(planner=FailingPlanner())
+    result = run_closed_loop(scenario, controller=controller)
+    summary = result.summary
+    first = controller.safety_events[0]
+    assert first.kind == "past_last_plan" and first.s_m == pytest.approx(4.0, abs=0.05)
+    assert summary["safety"]["fallback_engaged"]
+    assert not summary["off_road"] and summary["max_past_edge_m"] == 0.0
+    assert summary["max_abs_e_m"] < scenario.road_half_width_m
+    assert summary["off_road_distance_m"] == 0.0 and summary["off_road_time_s"] == 0.0
+    assert summary["end_reason"].startswith("nearly stopped")
+    c = result.trace.columns()
+    on_curve = (c["s"] > 12.0) & (np.hypot(c["vx"], c["vy"]) > 8.0)
+    assert on_curve.any() and np.all(c["plan_id"][on_curve] == -1)
+    assert np.mean(c["a_perp_ref"][on_curve]) < -0.5  # toward the right turn's centre
+    assert np.all(c["av_ref"][on_curve] <= -FALLBACK.min_braking_share * MU_G + 1e-9)
+
+
+def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_away():
+    """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m (the issue's runaway:
+    followed a plan that needs mu 2.4 at 22 m, drove 186 m off the road on its tick limit).
+    Now the plan is dropped when the car leaves the road, the fallback brakes at the friction
+    limit and turns back, and the run ends stopped, less than 2 m past the edge."""
+    result = run_closed_loop(case(80.0, 16.0, 1.6, 0.0, 3.0))
+    summary = result.summary
+    events = result.controller.safety_events
+    assert any(ev.kind == "plan_left" and "outside the drivable area" in ev.reason
+               for ev in events)
+    assert summary["end_reason"].startswith("nearly stopped")
+    assert summary["sim_time_s"] < 8.0
+    assert 0.0 < summary["max_past_edge_m"] < 2.0
+    assert summary["off_road_distance_m"] < 25.0
+
+
+def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
+    """70 km/h, the moose 20 m ahead: the first two plans used to end at IPOPT's iteration
+    limit (the friction slack's gradient, see test_planner) and the car hit the moose at
+    13 km/h. Solved for dmu = mu - mu_hat they converge; the plans brake to a stop before
+    the obstacle, and so does the car."""
+    scenario = case(70.0, 20.0, 1.3, 0.0, 2.5)
+    stalled = run_closed_loop(scenario, ControllerSettings(
+        solver=SolverSettings(friction_offset=False)))
+    assert [r.status for r in stalled.controller.records[:2]] == \
+        ["Maximum_Iterations_Exceeded"] * 2
+    result = run_closed_loop(scenario)
+    records = result.controller.records
+    assert all(r.status == "Solve_Succeeded" for r in records[:6])
+    summary = result.summary
+    assert not summary["collision"] and not summary["reached_obstacle"]
+    assert summary["end_reason"].startswith("nearly stopped")
+    assert result.trace.columns()["s"][-1] < 20.0
+
+
+@pytest.mark.parametrize("cell, past_edge_m", [
+    ((80.0, 16.0, 1.6, 0.0, 3.0), 2.0),     # the issue's runaway: 186 m off the road
+    ((70.0, 16.0, 1.6, 0.005, 2.5), 2.0),   # the issue's curve: left the road by 5 m
+    ((80.0, 24.0, 1.3, -0.005, 3.0), 0.0),  # the hand-over's braking along the path: 3.7 m
+    ((90.0, 16.0, 1.6, -0.005, 3.0), 4.0),  # hits the moose at 76 km/h: was 21 m off at 50 m
+])
+def test_no_run_ends_on_its_tick_limit_or_far_off_the_road(cell, past_edge_m):
+    """The grid's worst cells end stopped. Past the edge by less than 2 m, unless the car hit
+    the moose (at 76 km/h, for the last: no controller avoids that one)."""
+    summary = run_closed_loop(case(*cell), max_ticks=20_000).summary
+    assert summary["end_reason"].startswith("nearly stopped")
+    assert summary["max_past_edge_m"] <= past_edge_m
