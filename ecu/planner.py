@@ -231,24 +231,56 @@ class Plan:
         sigma = float(np.interp(s_m, self.s_nodes, self.sigma))
         return float(self.av[i]), float(self.a_perp[i]), sigma
 
-    def state_at(self, s_m: float) -> tuple[float, float, float]:
-        """(e, sigma, w) of the plan at ``s_m``, interpolated between the nodes."""
-        return (float(np.interp(s_m, self.s_nodes, self.e)),
-                float(np.interp(s_m, self.s_nodes, self.sigma)),
-                float(np.interp(s_m, self.s_nodes, self.w)))
-
-    def elapsed_s_at(self, s_m: float) -> float:
-        """Time the planned particle takes from the start to ``s_m``: dt/ds of (7),
-        integrated like (12b) (forward Euler over the nodes), interpolated in between."""
-        times = self.__dict__.get("_elapsed_nodes")
-        if times is None:
+    def _node_lists(self) -> tuple[list, list, list, list]:
+        """e, sigma, w and the elapsed time (7) at the nodes as Python lists, made once: the
+        plan monitor reads them every 1 ms step. The time is dt/ds of (7) integrated like
+        (12b), forward Euler over the nodes."""
+        lists = self.__dict__.get("_node_lists_cache")
+        if lists is None:
             kappa = np.zeros(len(self.s_nodes)) if self.kappa is None else self.kappa
             f = 1.0 - kappa * self.e
             v = np.sqrt(np.maximum(self.w, 1e-6))
             dt = np.diff(self.s_nodes) * f[:-1] / (v[:-1] * np.cos(self.sigma[:-1]))
             times = np.concatenate(([0.0], np.cumsum(dt)))
-            self.__dict__["_elapsed_nodes"] = times
-        return float(np.interp(s_m, self.s_nodes, times))
+            lists = (self.e.tolist(), self.sigma.tolist(), self.w.tolist(), times.tolist())
+            self.__dict__["_node_lists_cache"] = lists
+            self.__dict__["_grid"] = (float(self.s_nodes[1] - self.s_nodes[0]),
+                                      len(self.s_nodes))
+        return lists
+
+    def _between(self, s_m: float) -> tuple[int, float]:
+        """The node interval holding ``s_m`` (clamped to the plan) and the fraction into it."""
+        if "_grid" not in self.__dict__:
+            self._node_lists()
+        ds, n = self.__dict__["_grid"]
+        x = min(max((s_m - self.start_s_m) / ds, 0.0), n - 1.0)
+        i = min(int(x), n - 2)
+        return i, x - i
+
+    def bounds_lists(self) -> tuple[list, list] | None:
+        """emin and emax at the nodes as Python lists (None: a braking plan has none)."""
+        if self.emin is None or self.emax is None:
+            return None
+        lists = self.__dict__.get("_bounds_cache")
+        if lists is None:
+            lists = (np.asarray(self.emin, dtype=float).tolist(),
+                     np.asarray(self.emax, dtype=float).tolist())
+            self.__dict__["_bounds_cache"] = lists
+        return lists
+
+    def state_at(self, s_m: float) -> tuple[float, float, float]:
+        """(e, sigma, w) of the plan at ``s_m``, interpolated between the nodes."""
+        e, sigma, w, _ = self._node_lists()
+        i, a = self._between(s_m)
+        return (e[i] + a * (e[i + 1] - e[i]), sigma[i] + a * (sigma[i + 1] - sigma[i]),
+                w[i] + a * (w[i + 1] - w[i]))
+
+    def elapsed_s_at(self, s_m: float) -> float:
+        """Time the planned particle takes from the start to ``s_m`` ((7), see
+        ``_node_lists``), interpolated between the nodes."""
+        times = self._node_lists()[3]
+        i, a = self._between(s_m)
+        return times[i] + a * (times[i + 1] - times[i])
 
 
 def braking_plan(start_s_m: float, speed_mps: float, params: PlannerParams, plan_id: int = 0,

@@ -56,12 +56,12 @@ def velocity_angle(dpsi: float, vx: float, vy: float, min_speed_mps: float = 0.1
 def plan_bounds_at(plan: Plan, s: float) -> tuple[float, float] | None:
     """The drivable area (12c) the plan was solved for, at ``s``: between two nodes the wider
     of theirs (the bounds hold at the nodes only)."""
-    if plan.emin is None or plan.emax is None:
+    bounds = plan.bounds_lists()
+    if bounds is None:
         return None
-    ds = plan.s_nodes[1] - plan.s_nodes[0]
-    i = int(min(max((s - plan.start_s_m) // ds, 0), len(plan.s_nodes) - 2))
-    return (float(min(plan.emin[i], plan.emin[i + 1])),
-            float(max(plan.emax[i], plan.emax[i + 1])))
+    emin, emax = bounds
+    i, _ = plan._between(s)
+    return min(emin[i], emin[i + 1]), max(emax[i], emax[i + 1])
 
 
 def violation_beyond_start(plan: Plan) -> float:
