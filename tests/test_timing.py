@@ -118,17 +118,44 @@ def realtime_run(tmp_path: Path, name: str, *extra: str) -> tuple[dict, str]:
     return json.loads(summary.read_text()), proc.stdout + proc.stderr
 
 
+def _machine_busy_s() -> float:
+    """CPU seconds the whole machine has spent busy (every process, the host's steal too)."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n")[0].split()[1:9]]
+    user, nice, system, _idle, _iowait, irq, softirq, steal = fields
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def _children_cpu_s() -> float:
+    import resource
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+QUIET_OTHERS_CORES = 0.1
+"""A quiet host: everything but the run itself used at most a tenth of a core meanwhile."""
+
+
 @needs_netns
 @pytest.mark.slow
 def test_a_quiet_realtime_run_is_valid(tmp_path):
-    # The virtual machines this runs on lose a virtual CPU to their host for 100 ms now and then
-    # (a SCHED_FIFO loop alone on an idle guest sees it): the verdict rightly flags such a run.
-    # A quiet host passes in one of three short runs; a wrong verdict fails all three.
-    attempts = []
-    for attempt in range(3):
+    # "Quiet" is measured, not assumed: the CPU the rest of the machine used during the run
+    # (machine busy time minus the run's own processes). An attempt on a busy host does not
+    # count. The virtual machines this runs on also lose a virtual CPU to their host for up to
+    # 100 ms now and then, unseen by the guest (a SCHED_FIFO loop alone on an idle guest sees
+    # it), and the verdict rightly flags such a run: one of three quiet attempts must be valid;
+    # a wrong verdict fails all three.
+    quiet_attempts, busy_hosts = [], []
+    for attempt in range(6):
         log = tmp_path / f"quiet{attempt}.blf"
+        machine, ours, wall = _machine_busy_s(), _children_cpu_s(), time.monotonic()
         summary, output = realtime_run(tmp_path, f"quiet{attempt}", "--log", str(log))
+        others = (_machine_busy_s() - machine) - (_children_cpu_s() - ours)
+        others_cores = others / (time.monotonic() - wall)
         timing = summary["timing"]
+        assert timing["simulated"] is False and "plant" in timing and "ecu" in timing
+        assert timing["plant"]["ticks"] == summary["ticks"] > 300
+        assert timing["ecu"]["steps"] >= summary["ticks"] - 5
+        assert timing["ecu"]["plans_measured"] == summary["plans"]["count"] > 0
         if attempt == 0:  # the real-time log replays closely (bus_tools.replay)
             report = tmp_path / "replay.json"
             replayed = subprocess.run([MOOSE, "replay", str(log), "--scenario", "moving",
@@ -140,16 +167,20 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
             assert report["ticks_compared"] == summary["ticks"]
             assert report["max_abs_diff"].get("s", 0.0) < 0.01
             assert report["max_abs_diff"].get("vx", 0.0) < 0.01
-        attempts.append(timing["reasons"])
-        assert timing["simulated"] is False and "plant" in timing and "ecu" in timing
-        assert timing["plant"]["ticks"] == summary["ticks"] > 300
-        assert timing["ecu"]["steps"] >= summary["ticks"] - 5
-        assert timing["ecu"]["plans_measured"] == summary["plans"]["count"] > 0
+        if others_cores > QUIET_OTHERS_CORES:
+            busy_hosts.append(round(others_cores, 2))
+            continue
+        quiet_attempts.append(timing["reasons"])
         if timing["valid"]:
             assert timing["reasons"] == []
             assert "cannot be trusted" not in output and "timing valid" in output
             return
-    pytest.fail(f"three quiet real-time runs all judged not valid: {attempts}")
+        if len(quiet_attempts) == 3:
+            pytest.fail(f"three quiet real-time runs all judged not valid: {quiet_attempts}")
+    if not quiet_attempts:
+        pytest.skip(f"the host was never quiet: other processes used {busy_hosts} cores "
+                    "during the attempts")
+    pytest.fail(f"no quiet real-time run was valid: {quiet_attempts} (busy: {busy_hosts})")
 
 
 @needs_netns
