@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -10,6 +11,7 @@ from pathlib import Path
 import can
 import pytest
 
+from bus_tools import netns
 from bus_tools.codec import Packer, Parser, load_database
 from bus_tools.framelog import FrameLog, LogFormatError, check_log_path, mf4_available, read_log
 
@@ -107,3 +109,41 @@ def test_cli_refuses_a_bad_log_suffix_before_it_starts(tmp_path, command):
     assert proc.stderr.startswith("error: log file ") and "'.txt'" in proc.stderr
     assert ".blf" in proc.stderr and ".trc" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+NODES_DRIVER = """
+import json, subprocess, sys
+moose, out = sys.argv[1:3]
+ecu = subprocess.Popen([moose, "ecu", "--interface", "udp_multicast", "--log", out + "/ecu.asc"],
+                       stderr=subprocess.PIPE, text=True)
+plant = subprocess.run([moose, "plant", "--interface", "udp_multicast", "--scenario", "moving",
+                        "--until-s", "4", "--summary", out + "/s.json", "--log",
+                        out + "/plant.blf"], capture_output=True, text=True, timeout=240)
+_, ecu_err = ecu.communicate(timeout=60)
+print(json.dumps({"plant": plant.returncode, "ecu": ecu.returncode,
+                  "err": plant.stderr[-2000:] + ecu_err[-2000:]}))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not netns.can_unshare(),
+                    reason="no private network namespace (needs root and unshare -n)")
+def test_each_node_logs_what_it_sent_and_received_once(tmp_path):
+    key = os.urandom(32).hex()
+    proc = subprocess.run(netns.private_netns_command([sys.executable, "-c", NODES_DRIVER, MOOSE,
+                                                       str(tmp_path)]),
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "MOOSE_HIL_SECOC_KEY": key})
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["plant"] == 0 and result["ecu"] == 0, result["err"]
+    ticks = json.loads((tmp_path / "s.json").read_text())["ticks"]
+
+    def exchange(path):  # the 1 kHz exchange as a node logged it
+        return [(m.arbitration_id, bytes(m.data)) for m in read_log(path)
+                if m.arbitration_id in (0x100, 0x110)]
+
+    plant, ecu = exchange(tmp_path / "plant.blf"), exchange(tmp_path / "ecu.asc")
+    assert plant == ecu  # the same frames, in the same order, each once
+    assert [i for i, _ in plant].count(0x110) == ticks
+    assert [i for i, _ in plant].count(0x100) == ticks
