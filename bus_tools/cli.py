@@ -4,6 +4,7 @@
     moose-hil plant      the vehicle node            moose-hil ecu    the controller node
     moose-hil scenarios  the built-in scenarios       moose-hil vcan   up | down | status
     moose-hil busload    bus load from the DBC        moose-hil bench  the benchmarks
+    moose-hil record     the bus to log files         moose-hil replay a log against the plant
 
 Errors print ``error: ...`` and exit 1; ``--debug`` adds the traceback.
 """
