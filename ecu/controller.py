@@ -362,7 +362,9 @@ class Controller:
             usable = self._car_on_new_plan(plan)
         if usable:
             self.active = plan
-            self._active_since_s = self._now[0]
+            # when the car would have been at the plan's start on the plan's schedule (7):
+            # a plan taken late, past its start, is timed from there
+            self._active_since_s = self._now[0] - plan.elapsed_s_at(self._now[1])
             if self.first_plan is None:
                 self.first_plan = plan
             self.plans.append(plan)
