@@ -107,7 +107,10 @@ class ControllerSettings:
     (a start in the obstacle's span that the plan leaves at once); ``all``; ``none`` (the
     previous plan stays, as for a failed plan). Off the road the fallback (which never brakes
     less than ``FallbackParams.min_braking_share``) returns sooner than best-effort plans at
-    mu_hat, which the car, lagging their lateral acceleration, follows further out."""
+    mu_hat, which the car, lagging their lateral acceleration, follows further out: on the
+    144-cell grid (examples/sweeps/grid144.toml) ``start_only`` and ``none`` end 12 runs more
+    than 2 m past an edge (at most 5.3 m, each after hitting the moose), ``all`` 11 but up to
+    8.8 m."""
     fallback: FallbackParams = FallbackParams()
     """With ``safety_net``: the road-holding braking reference without a plan."""
 
