@@ -321,6 +321,36 @@ def _frame_log(args, config: dict):
     return FrameLog(paths, channel=_log_channel(config))
 
 
+RECORDER_RECEIVE_BUFFER = 4 << 20
+"""Bytes of socket receive buffer for the recorder (udp_multicast): when it is not scheduled
+for 100 ms the frames wait in the kernel instead of being dropped (the default holds ~200)."""
+
+
+def _enlarge_receive_buffer(bus) -> None:
+    import socket
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError):
+        return
+    if not isinstance(fd, int) or fd < 0 or _not_a_socket(fd):
+        return
+    try:
+        with socket.socket(fileno=os.dup(fd)) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECORDER_RECEIVE_BUFFER)
+            log.debug("recorder receive buffer: %d bytes",
+                      sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError as exc:
+        log.debug("could not enlarge the recorder's receive buffer: %s", exc)
+
+
+def _not_a_socket(fd: int) -> bool:
+    import stat
+    try:
+        return not stat.S_ISSOCK(os.fstat(fd).st_mode)
+    except OSError:
+        return True
+
+
 def cmd_record(args) -> int:
     """The bus recorder: every frame on the bus, to each log (python-can's writers by suffix:
     candump -L for ``--candump``)."""
@@ -332,6 +362,7 @@ def cmd_record(args) -> int:
     config = _bus_config(args)
     frame_log = FrameLog(paths, channel=_log_channel(config), candump=args.candump)
     bus = open_bus(config)
+    _enlarge_receive_buffer(bus)
     stop = {"flag": False}
 
     def _stop(signum, frame):

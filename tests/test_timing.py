@@ -156,7 +156,14 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
         assert timing["plant"]["ticks"] == summary["ticks"] > 300
         assert timing["ecu"]["steps"] >= summary["ticks"] - 5
         assert timing["ecu"]["plans_measured"] == summary["plans"]["count"] > 0
-        if attempt == 0:  # the real-time log replays closely (bus_tools.replay)
+        if others_cores > QUIET_OTHERS_CORES:
+            busy_hosts.append(round(others_cores, 2))
+            continue
+        quiet_attempts.append(timing["reasons"])
+        if timing["valid"]:
+            assert timing["reasons"] == []
+            assert "cannot be trusted" not in output and "timing valid" in output
+            # a valid real-time run's log replays closely (bus_tools.replay)
             report = tmp_path / "replay.json"
             replayed = subprocess.run([MOOSE, "replay", str(log), "--scenario", "moving",
                                        "--json", str(report)], capture_output=True, text=True,
@@ -167,13 +174,6 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
             assert report["ticks_compared"] == summary["ticks"]
             assert report["max_abs_diff"].get("s", 0.0) < 0.01
             assert report["max_abs_diff"].get("vx", 0.0) < 0.01
-        if others_cores > QUIET_OTHERS_CORES:
-            busy_hosts.append(round(others_cores, 2))
-            continue
-        quiet_attempts.append(timing["reasons"])
-        if timing["valid"]:
-            assert timing["reasons"] == []
-            assert "cannot be trusted" not in output and "timing valid" in output
             return
         if len(quiet_attempts) == 3:
             pytest.fail(f"three quiet real-time runs all judged not valid: {quiet_attempts}")
