@@ -86,10 +86,20 @@ class ControllerSettings:
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
     kind: str = "paper"
-    """Which controller: ``paper`` (the planner and follower of EQUATIONS.md sections 2-3) or
+    """Which controller: ``paper`` (the planner and follower of EQUATIONS.md sections 2-3);
     ``aeb``: the baseline every new car has, straight-line braking at the friction limit from
     detection through the same follower (av = -mu_hat g, a_perp = 0: theta_s = 180 deg, step
-    10's brake torques), never planning and never steering (steering rate 0)."""
+    10's brake torques), never planning and never steering (steering rate 0); ``robust``: the
+    paper's planner and follower with two changes (docs/campaign.md): where braking alone stops
+    the car ``robust_stop_margin_m`` short of the obstacle (at ``robust_brake_share`` of
+    mu_hat g) it brakes along the road and does not swerve; otherwise, when solving at the
+    trigger (``synchronous``), the first plan starts at detection from the measured state
+    instead of after 2 m of straight braking."""
+    robust_brake_share: float = 0.85
+    """``robust``: the deceleration braking alone is counted on, as a share of mu_hat g (the
+    follower brakes at gamma_T = 0.85 of each wheel's limit (38d))."""
+    robust_stop_margin_m: float = 0.5
+    """``robust``: braking alone is chosen only when it stops this far short of the obstacle."""
     safety_net: bool = True
     """``paper`` only, beyond the paper (``ecu/safety.py``): a solved plan is used only while
     the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked every step
@@ -222,6 +232,7 @@ class Controller:
         self._next_trigger_s: float | None = None
         self._last_solved: Plan | None = None
         self._handed_over = False
+        self._braking_alone = False  # robust: braking alone stops the car short of the obstacle
         self._worker_future: concurrent.futures.Future | None = None
         self._deferred_trigger: tuple | None = None
         threaded = not settings.synchronous or settings.overlap_solve
@@ -510,6 +521,8 @@ class Controller:
             if self._next_trigger_s is None:
                 self._next_trigger_s = s  # detection: the first 2 m are straight-line braking
                 self.active = braking_plan(s, speed, p, plan_id=0)
+                if self.settings.kind == "robust":
+                    self._robust_detection(s, e, meas, time_s, speed)
             self._activate(s)
             worker_busy = self._worker_future is not None and not self._worker_future.done()
             if self._pending is None and s >= self._next_trigger_s and not self._handed_over \
@@ -520,7 +533,9 @@ class Controller:
                     self._deferred_trigger = trigger
                 else:
                     self._trigger(*trigger)
-        if self.settings.safety_net and not aeb and self._without_plan():
+        if self._braking_alone:
+            av, a_perp, sigma_ref = self._fallback_reference(time_s)
+        elif self.settings.safety_net and not aeb and self._without_plan():
             av, a_perp, sigma_ref = self._fallback_reference(time_s)
         else:
             plan = self.active
@@ -536,6 +551,30 @@ class Controller:
             out.steer_rate_radps = 0.0  # brakes only: the steering wheel stays where it is
         self.last_output = out
         return out
+
+    def _robust_detection(self, s: float, e: float, meas: Measurement, time_s: float,
+                          speed: float) -> None:
+        """``robust`` at detection: brake along the road when that alone stops the car short of
+        the obstacle (never worse than braking); else solve the first plan from here and now,
+        so that the swerve starts at once (the 2 m of straight braking cost 0.1-0.26 m of
+        lateral offset at the moose: README, why the car lags its plans)."""
+        st = self.settings
+        p = st.planner
+        stopping_m = speed**2 / (2 * st.robust_brake_share * p.mu_hat * p.gravity_mps2)
+        if s + stopping_m + st.robust_stop_margin_m <= self.obstacle.from_s_m:
+            log.info("robust: braking alone stops in %.1f m, %.1f m short of the obstacle",
+                     stopping_m, self.obstacle.from_s_m - s - stopping_m)
+            self._braking_alone = True
+            self._handed_over = True  # no planning
+            return
+        if not st.synchronous:
+            return  # in real time a plan needs its solve time: the paper's schedule
+        sigma = meas.dpsi + math.atan2(meas.vy, max(meas.vx, 0.1))
+        start_state = np.array([e, sigma, speed**2])
+        pending = _Pending(s, s, time_s, p.replan_distance_m / max(speed, 0.1))
+        kappa, emin, emax = self._problem(s, start_state, time_s)
+        pending.plan = self.planner.solve(s, start_state, kappa, emin, emax, previous=None)
+        self._pending = pending  # activated at once by _activate, recorded like any plan
 
     def after_output(self) -> None:
         """With ``defer_trigger``: start the plan that this step's sample triggered."""

@@ -4,6 +4,9 @@
   printed. The default.
 - ``aeb``: the baseline every new car has: straight-line braking at the friction limit from
   detection, never steering (``ControllerSettings.kind``).
+- ``robust``: the paper's, but braking alone where it stops the car short of the obstacle, and
+  the first plan from detection instead of after 2 m of straight braking (in lockstep and in
+  process; docs/campaign.md).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -21,7 +24,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:  # the CLI reads CONTROLLER_KINDS without loading casadi
     from .controller import ControllerSettings
 
-CONTROLLER_KINDS = ("paper", "aeb")
+CONTROLLER_KINDS = ("paper", "aeb", "robust")
 """Every value of ``--controller`` and of the sweep's ``[run] controller``."""
 
 

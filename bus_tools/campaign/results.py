@@ -32,6 +32,8 @@ OUTCOME_FIELDS: dict[str, pa.DataType] = {
     "off_road": pa.bool_(),
     "final_speed_kmh": pa.float64(),
     "max_past_road_edge_m": pa.float64(),
+    "off_road_distance_m": pa.float64(),
+    "off_road_time_s": pa.float64(),
     "end_reason": pa.string(),
     "plans_count": pa.int64(),
     "plans_failed": pa.int64(),

@@ -161,6 +161,7 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
         row.update({"v_at_obstacle_kmh": None, "reached_obstacle": None,
                     "min_obstacle_clearance_m": None, "max_abs_e_m": None, "collision": None,
                     "off_road": None, "final_speed_kmh": None, "max_past_road_edge_m": None,
+                    "off_road_distance_m": None, "off_road_time_s": None,
                     "end_reason": None, "plans_count": None, "plans_failed": None,
                     "plans_missed": None, "runaway": None, "sim_time_s": None, "safe": False,
                     "error": error})
@@ -169,7 +170,11 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
     reached = summary.get("reached_obstacle")
     if reached is None:  # an older summary: the speed alone tells
         reached = summary.get("v_at_obstacle_kmh") is not None
-    past_edge = max(0.0, float(summary["max_abs_e_m"]) - case.values["road_half_width_m"])
+    # the judge's own measure where the summary has it (a summary of an older plant: |e| past
+    # the half width)
+    past_edge = float(summary.get("max_past_edge_m",
+                                  max(0.0, float(summary["max_abs_e_m"])
+                                      - case.values["road_half_width_m"])))
     end_reason = str(summary.get("end_reason", ""))
     stopped_or_ended = ("stopped" in end_reason or "end_s" in end_reason
                         or "until_s" in end_reason)
@@ -182,6 +187,8 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
         "off_road": bool(summary["off_road"]),
         "final_speed_kmh": float(summary["final_speed_kmh"]),
         "max_past_road_edge_m": past_edge,
+        "off_road_distance_m": summary.get("off_road_distance_m"),
+        "off_road_time_s": summary.get("off_road_time_s"),
         "end_reason": end_reason,
         "plans_count": int(plans.get("count", 0)),
         "plans_failed": int(plans.get("failed", 0)),

@@ -1,0 +1,46 @@
+"""The ``robust`` controller variant (ControllerSettings.kind, docs/campaign.md) against the
+paper's default."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bus_tools.closed_loop import run_closed_loop
+from ecu.variants import controller_settings
+from plant.scenario import BUILTIN_SCENARIOS, scenario_from_dict
+
+pytestmark = pytest.mark.slow
+
+
+def test_where_braking_alone_stops_short_robust_only_brakes():
+    scenario = replace(BUILTIN_SCENARIOS["straight"], initial_speed_kmh=50.0)
+    result = run_closed_loop(scenario, controller_settings("robust"))
+    columns = result.trace.columns()
+    assert result.summary["plans"]["count"] == 0  # nothing planned: no swerve
+    assert not result.summary["reached_obstacle"] and not result.summary["collision"]
+    assert np.max(np.abs(columns["e"])) < 0.05  # it keeps its lane while it brakes
+    assert np.all(columns["T_1"][5:] < -500.0)
+
+
+def test_elsewhere_robust_plans_from_detection_and_the_paper_after_2_m():
+    scenario = BUILTIN_SCENARIOS["straight"]
+    paper = run_closed_loop(scenario, controller_settings("paper"))
+    robust = run_closed_loop(scenario, controller_settings("robust"))
+    assert paper.controller.first_plan.start_s_m == pytest.approx(2.0, abs=0.05)
+    assert robust.controller.first_plan.start_s_m == pytest.approx(0.0, abs=1e-9)
+    assert not robust.summary["collision"] and not robust.summary["off_road"]
+    assert robust.summary["min_obstacle_clearance_m"] > paper.summary["min_obstacle_clearance_m"]
+
+
+def test_robust_passes_a_close_moose_the_paper_hits():
+    close = scenario_from_dict({"name": "close", "initial_speed_kmh": 80.0,
+                                "road_half_width_m": 3.0,
+                                "obstacle": {"from_s_m": 16.0, "to_s_m": 18.0, "edge_m": 1.6}})
+    paper = run_closed_loop(close, controller_settings("paper"))
+    robust = run_closed_loop(close, controller_settings("robust"))
+    assert paper.summary["collision"]
+    assert not robust.summary["collision"] and not robust.summary["off_road"]
+    assert robust.summary["min_obstacle_clearance_m"] > 0.0
