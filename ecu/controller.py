@@ -91,15 +91,16 @@ class ControllerSettings:
     detection through the same follower (av = -mu_hat g, a_perp = 0: theta_s = 180 deg, step
     10's brake torques), never planning and never steering (steering rate 0); ``robust``: the
     paper's planner and follower with two changes (docs/campaign.md): where braking alone stops
-    the car ``robust_stop_margin_m`` short of the obstacle (at ``robust_brake_share`` of
-    mu_hat g) it brakes along the road and does not swerve; otherwise, when solving at the
+    the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
+    deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
+    solving at the
     trigger (``synchronous``), the first plan starts at detection from the measured state
     instead of after 2 m of straight braking."""
-    robust_brake_share: float = 0.85
-    """``robust``: the deceleration braking alone is counted on, as a share of mu_hat g (the
-    follower brakes at gamma_T = 0.85 of each wheel's limit (38d))."""
-    robust_stop_margin_m: float = 0.5
-    """``robust``: braking alone is chosen only when it stops this far short of the obstacle."""
+    robust_brake_delay_s: float = 0.05
+    """``robust``: the time braking takes to build up (the follower's filters, the tyres'
+    slip), driven at the detection speed before the deceleration the follower commands at the
+    limit, gamma_T mux g (38d), counts (measured: the straight-line braking from 70 km/h stops
+    0.76 m, 39 ms, later than that deceleration alone says)."""
     safety_net: bool = True
     """``paper`` only, beyond the paper (``ecu/safety.py``): a solved plan is used only while
     the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked every step
@@ -533,8 +534,9 @@ class Controller:
                     self._deferred_trigger = trigger
                 else:
                     self._trigger(*trigger)
-        if self._braking_alone:
-            av, a_perp, sigma_ref = self._fallback_reference(time_s)
+        if self._braking_alone:  # as aeb: straight-line braking, the steering wheel held
+            av, a_perp, sigma_ref = self.active.reference_at(s) if s <= self.active.end_s_m \
+                else braking_plan(s, speed, p).reference_at(s)
         elif self.settings.safety_net and not aeb and self._without_plan():
             av, a_perp, sigma_ref = self._fallback_reference(time_s)
         else:
@@ -547,21 +549,23 @@ class Controller:
         self.last_reference = (av, a_perp, sigma_ref)
         out = follower_step(self.settings.follower, self.follower_state, meas, av, a_perp,
                             sigma_ref, dt_s)
-        if aeb:
+        if aeb or self._braking_alone:
             out.steer_rate_radps = 0.0  # brakes only: the steering wheel stays where it is
         self.last_output = out
         return out
 
     def _robust_detection(self, s: float, e: float, meas: Measurement, time_s: float,
                           speed: float) -> None:
-        """``robust`` at detection: brake along the road when that alone stops the car short of
+        """``robust`` at detection: brake as ``aeb`` does when that alone stops the car short of
         the obstacle (never worse than braking); else solve the first plan from here and now,
         so that the swerve starts at once (the 2 m of straight braking cost 0.1-0.26 m of
         lateral offset at the moose: README, why the car lags its plans)."""
         st = self.settings
         p = st.planner
-        stopping_m = speed**2 / (2 * st.robust_brake_share * p.mu_hat * p.gravity_mps2)
-        if s + stopping_m + st.robust_stop_margin_m <= self.obstacle.from_s_m:
+        fo = st.follower
+        deceleration = fo.gamma_t * (sum(fo.mux) / len(fo.mux)) * fo.gravity_mps2
+        stopping_m = speed * st.robust_brake_delay_s + speed**2 / (2 * deceleration)
+        if s + stopping_m <= self.obstacle.from_s_m:
             log.info("robust: braking alone stops in %.1f m, %.1f m short of the obstacle",
                      stopping_m, self.obstacle.from_s_m - s - stopping_m)
             self._braking_alone = True

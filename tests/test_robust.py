@@ -44,3 +44,15 @@ def test_robust_passes_a_close_moose_the_paper_hits():
     assert paper.summary["collision"]
     assert not robust.summary["collision"] and not robust.summary["off_road"]
     assert robust.summary["min_obstacle_clearance_m"] > 0.0
+
+
+def test_where_straight_braking_stops_short_robust_is_as_safe_as_aeb_on_a_curve():
+    # 70 km/h, the moose 20 m ahead on a left curve: braking alone stops 0.3 m short of it
+    curve = scenario_from_dict({"name": "curve", "initial_speed_kmh": 70.0,
+                                "curvature": [{"from_s_m": 0.0, "kappa_per_m": 0.005}],
+                                "obstacle": {"from_s_m": 20.0, "to_s_m": 22.0, "edge_m": 1.6}})
+    aeb = run_closed_loop(curve, controller_settings("aeb"))
+    robust = run_closed_loop(curve, controller_settings("robust"))
+    assert not aeb.summary["collision"] and not aeb.summary["off_road"]
+    assert not robust.summary["collision"] and not robust.summary["off_road"]
+    assert not robust.summary["reached_obstacle"] and robust.summary["plans"]["count"] == 0
