@@ -55,16 +55,24 @@ def test_spec_names_every_bad_key_and_value_at_once():
                                                                      "step": 10},
                              "friction": ["wet"]},
                     "search": {"axis": "friction", "low": 1.0, "high": 0.5,
-                               "resolution": 0.1},
+                               "resolution": -0.1},
                     "run": {"controller": ["paper", "mpc"], "mode": "remote", "speed": 1}},
                    source="s.toml")
     text = str(info.value)
     for fragment in ("unknown key 'nme'", "unknown axis 'speed'", "initial_speed_kmh.to",
-                     "axes.friction: expected numbers", "search.axis: 'friction' is also swept",
+                     "axes.friction: expected numbers", "search.high: expected > low",
+                     "search.resolution: expected > 0",
                      "unknown ['mpc']", "run.mode", "run: unknown key 'speed'"):
         assert fragment in text, fragment
     for axis in AXES:  # the allowed axes are listed
         assert axis in text
+
+
+def test_a_searched_axis_is_not_also_swept():
+    spec = parse_spec({"axes": {"initial_speed_kmh": [50.0, 60.0], "obstacle.edge_m": [1.3]},
+                       "search": {"axis": "initial_speed_kmh", "low": 30.0, "high": 90.0,
+                                  "resolution": 5.0}})
+    assert list(spec.axes) == ["obstacle.edge_m"] and spec.cells() == [{"obstacle.edge_m": 1.3}]
 
 
 def test_an_axis_range_is_inclusive_and_exact():
@@ -459,3 +467,31 @@ mode = "MODE"
             (local["safe"], local["collision"], local["reached_obstacle"])
         if local["reached_obstacle"]:
             assert bus["v_at_obstacle_kmh"] == pytest.approx(local["v_at_obstacle_kmh"], abs=0.5)
+
+
+def _indented_block(text: str, after: str) -> str:
+    """The first indented block after the line that starts with ``after``."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(after))
+    block, inside = [], False
+    for line in lines[start + 1:]:
+        if line.startswith("    "):
+            block.append(line[4:])
+            inside = True
+        elif inside and line.strip():
+            break
+    return "\n".join(block)
+
+
+def test_the_documented_spec_and_scenario_files_are_valid():
+    spec = parse_spec(tomllib.loads(_indented_block(
+        (REPO / "docs" / "campaign.md").read_text(), "## The spec")), source="docs")
+    assert spec.search.axis == "initial_speed_kmh"  # searched, so not also swept
+    assert set(spec.axes) == set(AXES) - {"initial_speed_kmh"}
+    assert spec.controllers == ("paper", "robust", "aeb")
+    scenario = scenario_from_dict(tomllib.loads(_indented_block(
+        (REPO / "README.md").read_text(), "## Scenario files")), source="README")
+    assert scenario.friction == 1.0 and scenario.obstacle.speed_mps == 1.0
+    for path in (REPO / "examples" / "sweeps").glob("*.toml"):
+        from bus_tools.campaign.spec import load_spec
+        assert load_spec(path).controllers == ("paper", "robust", "aeb"), path

@@ -11,7 +11,7 @@ its expansion into cases (docs/campaign.md).
     friction = [1.0, 0.7]                      # scales every tyre friction of the plant
     "ecu.mu_hat_ratio" = [0.9]                 # the ECU's estimate / the true lumped friction
     [search]                                   # optional: the boundary instead of the whole axis
-    axis = "initial_speed_kmh"
+    axis = "initial_speed_kmh"                 # (then not swept, if also under [axes])
     low = 30.0
     high = 160.0
     resolution = 1.0
@@ -74,7 +74,7 @@ class Search:
     """The boundary search along one axis, per cell of the other axes and per controller."""
 
     axis: str
-    """The axis searched (not also listed under [axes])."""
+    """The axis searched: instead of its values under [axes], if it is listed there too."""
     low: float
     """Lowest value tried; a cell unsafe here has no safe value (critical null)."""
     high: float
@@ -252,9 +252,6 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
             axis = raw_search.get("axis")
             if axis is not None and axis not in AXES:
                 errors.append(f"{where}.axis: unknown axis {axis!r} (expected one of: {allowed})")
-            elif axis in raw_axes:
-                errors.append(f"{where}.axis: {axis!r} is also swept under [axes]: search it or "
-                              "sweep it, not both")
             numbers = {}
             for key in ("low", "high", "resolution"):
                 if key in raw_search and not _is_number(raw_search[key]):
@@ -271,6 +268,8 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
                                   f"{numbers['resolution']}")
             if not errors and axis in AXES and len(numbers) == 3:
                 search = Search(axis, numbers["low"], numbers["high"], numbers["resolution"])
+                # "the boundary instead of the whole axis": an axis searched is not also swept
+                axes.pop(axis, None)
 
     raw_run = data.get("run", {})
     controllers: tuple[str, ...] = ("paper",)
