@@ -267,22 +267,30 @@ def bench_loop(backend: str, repetitions: int) -> dict:
 
 def bench_sweep(repetitions: int, quick: bool) -> dict:
     """Sweep throughput on the paper's neighbourhood (the straight road, the paper's controller,
-    speeds and obstacle distances around 90 km/h and 20 m): runs per second one after another in
-    this process, then on the embedded local cluster with one worker per core; and the
+    speeds, obstacle distances and edges around 90 km/h, 20 m and 1.3 m: 18 runs): runs per second one after another in
+    this process, then on the embedded local cluster with one worker per core (from the first
+    submission to the last result, the cluster's start, its shutdown and the outputs apart;
+    each worker builds its planner and plant model in its first run, as the sequential loop
+    did in its warm-up); and the
     in-process closed loop's real-time factor (simulated over wall time)."""
     import os
     import tempfile
     from .campaign.engine import run_sweep
     from .campaign.runner import run_case
     from .campaign.spec import grid_cases, parse_spec
+    from .campaign import runner
     axes = ({"initial_speed_kmh": [90.0], "obstacle.from_s_m": [18.0, 22.0]} if quick else
-            {"initial_speed_kmh": [80.0, 90.0, 100.0], "obstacle.from_s_m": [18.0, 20.0, 22.0]})
+            {"initial_speed_kmh": [85.0, 90.0, 95.0], "obstacle.from_s_m": [19.0, 20.0, 21.0],
+             "obstacle.edge_m": [1.2, 1.3]})
     spec = parse_spec({"name": "bench", "base": "straight", "axes": axes})
     cases = grid_cases(spec)
-    run_case(cases[0])  # warm-up: this process's planner is built once, as in a worker
     sequential, factors, cluster, after_start, starts = [], [], [], [], []
     workers = os.cpu_count() or 1
     for _ in range(repetitions):
+        # as a new worker: the plant model and the planner built before the first run
+        runner._PLANNERS.clear()
+        runner._MODEL = None
+        runner.dask_setup()
         started = time.perf_counter()
         rows = [run_case(case) for case in cases]
         sequential.append(len(cases) / (time.perf_counter() - started))

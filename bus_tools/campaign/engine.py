@@ -141,6 +141,9 @@ def _client(scheduler: str | None, workers: int | None):
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            host="127.0.0.1", dashboard_address="127.0.0.1:0",
                            silence_logs=logging.ERROR,
+                           # each worker imports the models and builds the plant model and the
+                           # paper's planner at its start (runner.dask_setup)
+                           preload=["bus_tools.campaign.runner"],
                            # numerical libraries single-threaded: one run per core
                            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                                 "MKL_NUM_THREADS": "1"})
@@ -248,6 +251,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
         for bisection in bisections:
             for value in bisection.first_probes():
                 probe(bisection, value)
+        runs_started = time.perf_counter()
         progress()
         while ready or pending:
             while ready:
@@ -273,6 +277,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 store.flush()
                 last_flush = time.monotonic()
             progress()
+        runs_s = time.perf_counter() - runs_started
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -293,8 +298,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
         "runs": len(rows), "reused_from_earlier": reused, "wall_time_s": wall,
         "runs_per_s": (len(rows) - reused) / wall if wall > 0 else None,
         "cluster_start_s": cluster_start_s,
-        "runs_per_s_after_start": (len(rows) - reused) / (wall - cluster_start_s)
-        if wall > cluster_start_s else None,
+        "runs_s": runs_s,
+        "runs_per_s_after_start": (len(rows) - reused) / runs_s if runs_s > 0 else None,
         "workers": workers if not scheduler else None,
         "scheduler": scheduler or os.environ.get(SCHEDULER_ENV) or "local",
         "failures": failures, "boundaries": boundaries})

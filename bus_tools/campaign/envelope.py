@@ -59,8 +59,15 @@ def swerve_limit_kmh(distance_m: float, edge_m: float, friction: float) -> float
     return 3.6 * distance_m * math.sqrt(LUMPED_FRICTION * friction * GRAVITY_MPS2 / (2 * edge_m))
 
 
+SHORT = {"initial_speed_kmh": "v0", "obstacle.from_s_m": "d", "obstacle.edge_m": "edge",
+         "obstacle.speed_mps": "v_obs", "curvature_per_m": "kappa",
+         "road_half_width_m": "w", "friction": "mu x", "ecu.mu_hat_ratio": "mu_hat/mu",
+         "end_s_m": "end"}
+"""Panel titles: short names (the axis labels carry the long ones)."""
+
+
 def _title(combo: dict) -> str:
-    return ", ".join(f"{LABELS.get(k, k).split(' [')[0]} {v:g}" for k, v in combo.items())
+    return ", ".join(f"{SHORT.get(k, k)} {v:g}" for k, v in combo.items())
 
 
 def write_envelope(path: Path, spec: SweepSpec, rows: list[dict], boundaries: list[dict]) -> None:

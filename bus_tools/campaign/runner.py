@@ -61,6 +61,15 @@ def _plant_model():
     return _MODEL
 
 
+def dask_setup(worker=None) -> None:
+    """Dask's preload hook (``LocalCluster(preload=[this module])``, ``dask worker --preload
+    bus_tools.campaign.runner``): a new worker imports the models and builds the plant model and
+    the paper's planner before it takes its first run, so that runs measure runs."""
+    from ecu.controller import ControllerSettings
+    _plant_model().prepare()
+    _planner(ControllerSettings())
+
+
 def _settings(case: Case):
     from dataclasses import replace
     from ecu.controller import ControllerSettings
