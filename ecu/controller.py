@@ -523,21 +523,19 @@ class Controller:
                 self._next_trigger_s = s  # detection: the first 2 m are straight-line braking
                 self.active = braking_plan(s, speed, p, plan_id=0)
                 if self.settings.kind == "robust":
-                    self._robust_detection(s, e, meas, time_s, speed)
+                    self._robust_detection(s, e, self._now[3], time_s, speed)
             self._activate(s)
             worker_busy = self._worker_future is not None and not self._worker_future.done()
             if self._pending is None and s >= self._next_trigger_s and not self._handed_over \
                     and not worker_busy:
-                sigma = meas.dpsi + math.atan2(meas.vy, max(meas.vx, 0.1))
-                trigger = (s, np.array([e, sigma, speed**2]), time_s, speed)
+                trigger = (s, np.array([e, self._now[3], speed**2]), time_s, speed)
                 if self.settings.defer_trigger:
                     self._deferred_trigger = trigger
                 else:
                     self._trigger(*trigger)
-        if self._braking_alone:  # as aeb: straight-line braking, the steering wheel held
-            av, a_perp, sigma_ref = self.active.reference_at(s) if s <= self.active.end_s_m \
-                else braking_plan(s, speed, p).reference_at(s)
-        elif self.settings.safety_net and not aeb and self._without_plan():
+        # robust braking alone follows its straight-line braking as aeb does (no fallback)
+        if self.settings.safety_net and not aeb and not self._braking_alone and \
+                self._without_plan():
             av, a_perp, sigma_ref = self._fallback_reference(time_s)
         else:
             plan = self.active
@@ -554,7 +552,7 @@ class Controller:
         self.last_output = out
         return out
 
-    def _robust_detection(self, s: float, e: float, meas: Measurement, time_s: float,
+    def _robust_detection(self, s: float, e: float, sigma: float, time_s: float,
                           speed: float) -> None:
         """``robust`` at detection: brake as ``aeb`` does when that alone stops the car short of
         the obstacle (never worse than braking); else solve the first plan from here and now,
@@ -573,7 +571,6 @@ class Controller:
             return
         if not st.synchronous:
             return  # in real time a plan needs its solve time: the paper's schedule
-        sigma = meas.dpsi + math.atan2(meas.vy, max(meas.vx, 0.1))
         start_state = np.array([e, sigma, speed**2])
         pending = _Pending(s, s, time_s, p.replan_distance_m / max(speed, 0.1))
         kappa, emin, emax = self._problem(s, start_state, time_s)
