@@ -21,7 +21,7 @@ import pytest
 from bus_tools.campaign.engine import _Bisection
 from bus_tools.campaign.results import OUTCOME_FIELDS, SCHEMA
 from bus_tools.campaign.spec import (AXES, PAPER_MU_HAT_RATIO, LUMPED_FRICTION, SweepSpecError,
-                                     grid_cases, make_case, parse_spec)
+                                     grid_cases, parse_spec)
 from plant.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario, scenario_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -437,7 +437,7 @@ controller = ["aeb"]
             pq.read_table(tmp_path / "o" / "results.parquet").to_pylist()}
     assert rows[critical]["safe"] and not rows[critical + 5.0]["safe"]
     assert all(r["safe"] == (v <= critical) for v, r in rows.items())
-    from bus_tools.campaign.envelope import braking_limit_kmh
+    from bus_tools.campaign.runner import braking_limit_kmh
     assert 50.0 <= critical <= braking_limit_kmh(20.0, 1.0)  # the brakes are 85 % of it
     assert boundary["probes"] == len(rows) <= 2 + 4
     assert (tmp_path / "o" / "envelope.png").exists()

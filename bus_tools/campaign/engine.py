@@ -25,7 +25,7 @@ from typing import Callable
 
 from ..errors import MooseHilError
 from .results import ResultStore, write_failures, write_summary
-from .runner import run_case
+from .runner import outcome, run_case
 from .spec import Case, SweepSpec, grid_cases, make_case
 
 log = logging.getLogger(__name__)
@@ -173,7 +173,6 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     try:
         from distributed import as_completed
         futures = as_completed()
-        pending: dict[str, Case] = {}
         tally = {"safe": 0, "unsafe": 0, "errors": 0, "done": 0}
         last_flush = time.monotonic()
         by_future: dict = {}
@@ -199,8 +198,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 count(row)
                 return row
             future = client.submit(run_case, case, key=f"moose-hil-run-{key}")
-            by_future[future.key] = case
-            pending[key] = case
+            by_future[future.key] = case  # the runs under way
             futures.add(future)
             return None
 
@@ -223,7 +221,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                     ready.append((case, row))
         else:
             s = spec.search
-            for cell_id, cell in enumerate(spec.cells()):
+            for cell in spec.cells():
                 for controller in spec.controllers:
                     bisections.append(_Bisection(len(bisections), cell, controller, s.low,
                                                  s.high, s.resolution))
@@ -245,34 +243,32 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
             if spec.search is None:
                 return
             bisection, value = index_of[case.run_key]
-            for value in bisection.record(value, bool(row["safe"]) and row["error"] is None):
-                probe(bisection, value)
+            for next_value in bisection.record(value, bool(row["safe"]) and row["error"] is None):
+                probe(bisection, next_value)
 
         for bisection in bisections:
             for value in bisection.first_probes():
                 probe(bisection, value)
         runs_started = time.perf_counter()
         progress()
-        while ready or pending:
+        while ready or by_future:
             while ready:
                 case, row = ready.pop(0)
                 advance(case, row)
-            if not pending:
+            if not by_future:
                 break
             future = next(futures)
             case = by_future.pop(future.key)
-            pending.pop(case.run_key, None)
             if future.status == "finished":
                 row = future.result()
             else:  # the worker died on it more often than allowed, or it was cancelled
-                from .runner import outcome
                 row = outcome(case, None, error=f"{type(future.exception()).__name__}: "
                                                 f"{future.exception()}")
             future.release()
             store.add(row)
             count(row)
             advance(case, row)
-            if len(store._pending) >= batch_size or \
+            if store.unflushed >= batch_size or \
                     time.monotonic() - last_flush > FLUSH_EVERY_S:
                 store.flush()
                 last_flush = time.monotonic()

@@ -18,8 +18,8 @@ import itertools
 import math
 from pathlib import Path
 
-from .runner import GRAVITY_MPS2
-from .spec import AXES, LUMPED_FRICTION, SweepSpec
+from .runner import braking_limit_kmh, swerve_limit_kmh
+from .spec import AXES, SweepSpec
 
 OUTCOMES = ("safe", "off road", "collision", "error")
 COLOURS = {"safe": "#4caf50", "off road": "#ff9800", "collision": "#d32f2f", "error": "#9e9e9e"}
@@ -45,18 +45,6 @@ def outcome_of(row: dict) -> str:
 def _plot_axes(names: list[str]) -> list[str]:
     preferred = [n for n in _PREFERRED if n in names]
     return preferred + [n for n in names if n not in preferred]
-
-
-def braking_limit_kmh(distance_m: float, friction: float) -> float:
-    """The highest speed braking alone stops from within ``distance_m``."""
-    return 3.6 * math.sqrt(2 * LUMPED_FRICTION * friction * GRAVITY_MPS2 * distance_m)
-
-
-def swerve_limit_kmh(distance_m: float, edge_m: float, friction: float) -> float:
-    """The highest speed at which a point mass still swerves ``edge_m`` within ``distance_m``."""
-    if edge_m <= 0:
-        return math.inf
-    return 3.6 * distance_m * math.sqrt(LUMPED_FRICTION * friction * GRAVITY_MPS2 / (2 * edge_m))
 
 
 SHORT = {"initial_speed_kmh": "v0", "obstacle.from_s_m": "d", "obstacle.edge_m": "edge",

@@ -118,6 +118,11 @@ class ResultStore:
                 self._part = max(self._part, int(path.stem.split("-")[1]))
         return len(self.rows)
 
+    @property
+    def unflushed(self) -> int:
+        """Rows added since the last flush."""
+        return len(self._pending)
+
     def add(self, row: dict) -> None:
         self.rows[row["run_key"]] = row
         self._pending.append(row)
@@ -186,12 +191,8 @@ def write_summary(out_dir: Path, spec: SweepSpec, rows: list[dict], extra: dict)
 
 def replay_command(case: Case, scenario_path: Path, rrd_path: Path) -> list[str]:
     """The ``moose-hil run`` command line that replays ``case`` with a Rerun recording."""
-    argv = ["moose-hil", "run", "--scenario", str(scenario_path), "--controller",
-            case.controller, "--mu-hat", repr(case.mu_hat), "--planner-backend",
-            case.planner_backend, "--rrd", str(rrd_path)]
-    if case.faults:
-        argv += ["--faults", f"{case.faults},seed={case.seed}"]
-    return argv
+    return ["moose-hil", "run", "--scenario", str(scenario_path), *case.run_options(),
+            "--rrd", str(rrd_path)]
 
 
 def write_failures(out_dir: Path, cases: dict[str, Case], rows: list[dict]) -> int:

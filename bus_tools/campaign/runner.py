@@ -20,6 +20,8 @@ import tomllib
 from collections import OrderedDict
 from pathlib import Path
 
+from plant.params import GRAVITY_MPS2
+
 from .spec import LUMPED_FRICTION, Case
 
 log = logging.getLogger(__name__)
@@ -28,7 +30,6 @@ BUS_RUN_TIMEOUT_S = 600.0
 """A bus run that has not finished by then is stopped and reported as an error."""
 RUNAWAY_PAST_EDGE_M = 2.0
 """A run that goes further than this past the road edge has run away."""
-GRAVITY_MPS2 = 9.81
 
 _PLANNERS: OrderedDict = OrderedDict()
 _PLANNER_CACHE_SIZE = 4
@@ -84,25 +85,36 @@ def scenario_of(case: Case):
     return scenario_from_dict(tomllib.loads(case.scenario_toml), source=f"case {case.index}")
 
 
+def braking_limit_kmh(distance_m: float, friction: float) -> float:
+    """The highest speed from which braking alone stops a point mass within ``distance_m``
+    (v^2 / (2 mu g) <= d, mu = 1.19 times the friction)."""
+    return 3.6 * math.sqrt(2 * LUMPED_FRICTION * friction * GRAVITY_MPS2 * distance_m)
+
+
+def swerve_limit_kmh(distance_m: float, edge_m: float, friction: float) -> float:
+    """The highest speed at which a point mass still swerves ``edge_m`` aside within
+    ``distance_m`` (0.5 mu g (d / v)^2 >= edge)."""
+    if edge_m <= 0:
+        return math.inf
+    return 3.6 * distance_m * math.sqrt(LUMPED_FRICTION * friction * GRAVITY_MPS2 / (2 * edge_m))
+
+
 def physics(case: Case) -> dict:
-    """What physics allows in this case (point mass at the tyres' lumped friction mu = 1.19
-    times the friction): braking alone stops in v^2 / (2 mu g); swerving past needs
-    0.5 mu g (d / v)^2 >= edge. ``swerve_margin`` is the ratio of the two sides."""
+    """What physics allows in this case, from the two limits above: ``braking_suffices``, and
+    ``swerve_margin`` = 0.5 mu g (d / v)^2 / edge = (swerve limit / v)^2."""
     values = case.values
-    mu = LUMPED_FRICTION * values["friction"]
-    speed = values["initial_speed_kmh"] / 3.6
     distance = values.get("obstacle.from_s_m")
     edge = values.get("obstacle.edge_m")
     if distance is None or edge is None:
         return {"braking_suffices": None, "swerve_margin": None}
-    stopping = speed**2 / (2 * mu * GRAVITY_MPS2)
-    reach = 0.5 * mu * GRAVITY_MPS2 * (distance / speed) ** 2
-    return {"braking_suffices": bool(stopping <= distance),
-            "swerve_margin": float(reach / edge) if edge > 0 else math.inf}
+    speed_kmh = values["initial_speed_kmh"]
+    friction = values["friction"]
+    return {"braking_suffices": bool(speed_kmh <= braking_limit_kmh(distance, friction)),
+            "swerve_margin": float((swerve_limit_kmh(distance, edge, friction) / speed_kmh)**2)}
 
 
 def run_case(case: Case) -> dict:
-    """Run ``case`` and return its result row (``results.ROW_FIELDS``)."""
+    """Run ``case`` and return its result row (the columns of ``results.SCHEMA``)."""
     started = time.perf_counter()
     try:
         if case.mode == "in-process":
@@ -142,11 +154,8 @@ def _run_on_bus(case: Case) -> dict:
         scenario_file.write_text(case.scenario_toml)
         summary_file = Path(tmp) / "summary.json"
         argv = [sys.executable, "-m", "bus_tools.cli", "run", "--scenario", str(scenario_file),
-                "--mode", "lockstep", "--interface", "udp_multicast",
-                "--controller", case.controller, "--mu-hat", repr(case.mu_hat),
-                "--planner-backend", case.planner_backend, "--summary", str(summary_file)]
-        if case.faults:
-            argv += ["--faults", f"{case.faults},seed={case.seed}"]
+                "--mode", "lockstep", "--interface", "udp_multicast", *case.run_options(),
+                "--summary", str(summary_file)]
         env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
         proc = subprocess.run(private_netns_command(argv), capture_output=True, text=True,
                               timeout=BUS_RUN_TIMEOUT_S, env=env)

@@ -141,6 +141,14 @@ class Case:
     search_step: int = -1
     """The probe's order within its cell (-1: a grid run)."""
 
+    def run_options(self) -> list[str]:
+        """The ``moose-hil run`` options that give this run's ECU and faults."""
+        options = ["--controller", self.controller, "--mu-hat", repr(self.mu_hat),
+                   "--planner-backend", self.planner_backend]
+        if self.faults:
+            options += ["--faults", f"{self.faults},seed={self.seed}"]
+        return options
+
     @property
     def run_key(self) -> str:
         """What identifies the run (not its position): what ``--resume`` matches on."""
