@@ -209,10 +209,10 @@ def cmd_plant(args) -> int:
         result = getattr(node, "result", None)
         if result is not None:
             if faults.text:
-                result.summary["faults"] = {**faults.as_dict(),
-                                            "plant": node_bus.stats().get("faults_applied", {})}
+                result.run_summary.faults = {**faults.as_dict(),
+                                             "plant": node_bus.stats().get("faults_applied", {})}
                 if args.ecu_report and Path(args.ecu_report).exists():
-                    result.summary["faults"]["ecu"] = json.loads(
+                    result.run_summary.faults["ecu"] = json.loads(
                         Path(args.ecu_report).read_text()).get("faults_applied", {})
             if args.summary:
                 _write_json(args.summary, result.summary)

@@ -1,7 +1,7 @@
-"""The in-process closed loop: plant <-> controller at 1 kHz, no bus (issue 3's runner).
+"""The in-process closed loop: plant <-> controller at 1 kHz, no bus (docs/controller.md).
 
 The ECU side gets only what the bus would give it: the vehicle sample each tick, the road once
-and the obstacle observation every ``perception_period_ticks`` (as the plant's perception frames
+and the obstacle observation every ``PERCEPTION_PERIOD_TICKS`` (as the plant's perception frames
 do in the HIL). Lockstep semantics: the command computed from the sample of tick k is applied
 for the integration of tick k -> k + 1.
 """
@@ -9,11 +9,8 @@ for the integration of tick k -> k + 1.
 from __future__ import annotations
 
 import logging
-import statistics
 import time
-from dataclasses import dataclass, field
-
-import numpy as np
+from dataclasses import dataclass
 
 from ecu.constraints import ObstacleKnowledge, RoadKnowledge
 from ecu.controller import Controller, ControllerSettings
@@ -22,20 +19,11 @@ from plant.model import PlantModel
 from plant.scenario import Scenario
 from plant.world import World
 
+from .core.summary import PlansSummary, RunSummary
+from .core.tick import PERCEPTION_PERIOD_TICKS
+from .core.trace import IN_PROCESS_FIELDS, Trace, controller_values, vehicle_values
+
 log = logging.getLogger(__name__)
-
-PERCEPTION_PERIOD_TICKS = 20
-"""The obstacle is observed every 20 ms (the ENV_OBSTACLE frame's cycle in the HIL)."""
-
-TRACE_FIELDS = (
-    "tick", "time_s", "s", "e", "dpsi", "vx", "vy", "r", "delta",
-    "omega_1", "omega_2", "omega_3", "omega_4", "alpha_1", "alpha_2", "alpha_3", "alpha_4",
-    "Fz_1", "Fz_2", "Fz_3", "Fz_4", "vx_dot", "vy_dot",
-    "steer_rate", "T_1", "T_2", "T_3", "T_4",
-    "av_ref", "a_perp_ref", "sigma_ref", "theta_s", "lambda", "mz_des", "mz_est",
-    "alpha_star_r", "alpha_des_r", "alpha_des_1", "alpha_des_2", "plan_id", "obstacle_edge",
-)
-
 
 def road_knowledge(scenario: Scenario) -> RoadKnowledge:
     """What the road frames tell the ECU about a scenario's road."""
@@ -51,49 +39,24 @@ def measurement_of(sample) -> Measurement:
 
 
 @dataclass
-class Trace:
-    """Per-tick columns of a run (for figures, the recording and tests)."""
-
-    rows: list[tuple] = field(default_factory=list)
-
-    def append(self, row: tuple) -> None:
-        self.rows.append(row)
-
-    def columns(self) -> dict[str, np.ndarray]:
-        if not self.rows:
-            return {name: np.zeros(0) for name in TRACE_FIELDS}
-        array = np.asarray(self.rows, dtype=float)
-        return {name: array[:, i] for i, name in enumerate(TRACE_FIELDS)}
-
-
-@dataclass
 class RunResult:
-    summary: dict
+    run_summary: RunSummary
     trace: Trace
     controller: Controller
     world: World
 
-
-def plans_summary(records) -> dict:
-    solve = [r.solve_ms for r in records if r.solve_ms == r.solve_ms]  # not NaN
-    return {
-        "count": len(records),
-        "solve_ms_median": float(statistics.median(solve)) if solve else 0.0,
-        "solve_ms_max": float(max(solve)) if solve else 0.0,
-        "missed": int(sum(1 for r in records if r.missed)),
-        "failed": int(sum(1 for r in records if not r.success and r.plan_id >= 0)),
-        "iterations_median": float(statistics.median([r.iterations for r in records]))
-        if records else 0.0,
-    }
+    @property
+    def summary(self) -> dict:
+        """The run summary's JSON object (``bus_tools.core.summary``)."""
+        return self.run_summary.to_dict()
 
 
-def trace_row(sample, out, reference, plan_id: int, edge: float) -> tuple:
-    return (sample.tick, sample.tick * 1e-3, sample.s, sample.e, sample.dpsi, sample.vx,
-            sample.vy, sample.r, sample.delta, *sample.omega, *sample.alpha, *sample.fz,
-            sample.vx_dot, sample.vy_dot, out.steer_rate_radps, *out.brake_torque_nm,
-            reference[0], reference[1], reference[2], out.theta_s, out.lambda_, out.mz_des,
-            out.mz_est, out.alpha_star_rear, out.alpha_des_rear, *out.alpha_des_front,
-            plan_id, edge)
+def plans_summary(records) -> PlansSummary:
+    """The planner's record from the controller's plan records."""
+    return PlansSummary.of((r.solve_ms for r in records), count=len(records),
+                           missed=sum(1 for r in records if r.missed),
+                           failed=sum(1 for r in records if not r.success and r.plan_id >= 0),
+                           iterations=[r.iterations for r in records])
 
 
 def run_closed_loop(scenario: Scenario, settings: ControllerSettings = ControllerSettings(),
@@ -106,7 +69,7 @@ def run_closed_loop(scenario: Scenario, settings: ControllerSettings = Controlle
     world = World(scenario, model)
     controller = controller or Controller(settings)
     controller.set_road(road_knowledge(scenario))
-    trace = Trace()
+    trace = Trace(IN_PROCESS_FIELDS)
     dt_s = world.dt_s
     edge = float("nan")
     while not world.finished(until_s_m) and world.tick < max_ticks:
@@ -124,15 +87,15 @@ def run_closed_loop(scenario: Scenario, settings: ControllerSettings = Controlle
         controller.after_output()  # a deferred trigger (ControllerSettings.defer_trigger)
         if keep_trace:
             plan_id = controller.active.plan_id if controller.active is not None else -1
-            trace.append(trace_row(sample, out, controller.last_reference, plan_id, edge))
+            trace.append((sample.tick, sample.tick * dt_s, *vehicle_values(sample),
+                          out.steer_rate_radps, *out.brake_torque_nm,
+                          *controller_values(controller.last_reference, out, plan_id), edge))
         world.advance()
     controller.close()
-    summary = {
-        "scenario": scenario.name, "mode": "in-process", "interface": "none", "channel": "none",
-        **world.judge.result(),
-        "plans": plans_summary(controller.records),
-        "safety": controller.safety_summary(),
-        "sim_time_s": world.time_s, "wall_time_s": time.perf_counter() - wall_start,
-        "end_reason": world.end_reason or "max_ticks",
-    }
+    summary = RunSummary(
+        scenario=scenario.name, mode="in-process", interface="none", channel="none",
+        outcome=world.judge.outcome(), plans=plans_summary(controller.records),
+        safety=controller.safety_summary(), sim_time_s=world.time_s,
+        wall_time_s=time.perf_counter() - wall_start,
+        end_reason=world.end_reason or "max_ticks")
     return RunResult(summary, trace, controller, world)

@@ -13,7 +13,7 @@
 - ``planner.png``: planner time per plan against the plan's start s with the budget (the time
   to drive 2 m) and missed plans marked; iterations below.
 
-``columns`` is any subset of the closed loop's trace columns (``TRACE_FIELDS``); a panel whose
+``columns`` is any subset of the trace's columns (``bus_tools.core.trace``); a panel whose
 columns are missing is drawn as a note saying what it needs. Everything comes from the data
 passed in (this run); nothing is read from disk.
 """

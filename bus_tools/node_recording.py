@@ -54,11 +54,6 @@ def road_view(road, obstacle, end_s_m: float) -> RoadView:
     return RoadView(segments, road.emax_m, end_s_m, obstacle)
 
 
-def _columns(fields, rows) -> dict[str, np.ndarray]:
-    array = np.asarray(rows, dtype=float)
-    return {name: array[:, i] for i, name in enumerate(fields)}
-
-
 class NodeRecorder:
     """Hooks the node loops call; everything is best effort and never raises into the loop."""
 
@@ -83,16 +78,14 @@ class NodeRecorder:
 
     def on_plant_tick(self, node) -> None:
         self._realtime = node.settings.mode == "realtime"
-        if not self._realtime and len(node.trace_rows) - self._logged_rows >= self.chunk_ticks:
+        if not self._realtime and len(node.trace) - self._logged_rows >= self.chunk_ticks:
             self._flush_plant(node)
 
     def _flush_plant(self, node, final: bool = False) -> None:
-        from plant.node import PLANT_TRACE_FIELDS
-        rows = node.trace_rows[self._logged_rows:]
-        if not rows:
+        if len(node.trace) <= self._logged_rows:
             return
-        self._logged_rows = len(node.trace_rows)
-        cols = _columns(PLANT_TRACE_FIELDS, rows)
+        cols = node.trace.columns(start=self._logged_rows)
+        self._logged_rows = len(node.trace)
         self._add_rates(cols)
         self._guard(recording.log_columns, self.rec, cols, applied_inputs=True)
         self._guard(recording.log_scene_columns, self.rec, cols, self.scenario, final=final)
@@ -117,27 +110,26 @@ class NodeRecorder:
         self._realtime = node.result.mode == "realtime"
         if self._realtime:
             return
-        if len(node.result.trace_rows) - self._logged_rows >= self.chunk_ticks:
+        if len(node.result.trace) - self._logged_rows >= self.chunk_ticks:
             self._flush_ecu(node)
 
     def _flush_ecu(self, node, final: bool = False) -> None:
-        from ecu.node import ECU_TRACE_FIELDS
-        rows = node.result.trace_rows[self._logged_rows:]
-        if rows:
-            self._logged_rows = len(node.result.trace_rows)
-            self._guard(recording.log_columns, self.rec, _columns(ECU_TRACE_FIELDS, rows))
+        trace = node.result.trace
+        if len(trace) > self._logged_rows:
+            cols = trace.columns(start=self._logged_rows)
+            self._logged_rows = len(trace)
+            self._guard(recording.log_columns, self.rec, cols)
         controller = node.controller
         if controller is None or node._road is None:
             return
         view = road_view(node._road, node._obstacle, 50.0)
         records = controller.records[self._plans_logged:]
         plans = {p.plan_id: p for p in controller.plans}
-        trace = node.result.trace_rows
-        ticks_s = np.asarray([row[2] for row in trace]) if trace else np.zeros(0)
+        s_m, times_s = trace.column("s"), trace.column("time_s")
         for record in records:
             # the plan becomes active when the car reaches its start
-            i = int(np.searchsorted(ticks_s, record.start_s_m)) if len(ticks_s) else 0
-            time_s = trace[min(i, len(trace) - 1)][1] if trace else 0.0
+            i = int(np.searchsorted(s_m, record.start_s_m)) if len(s_m) else 0
+            time_s = float(times_s[min(i, len(times_s) - 1)]) if len(times_s) else 0.0
             plan = plans.get(record.plan_id)
             if plan is not None and record.used:
                 self._guard(recording.log_plan, self.rec, plan, time_s, view,
@@ -148,7 +140,7 @@ class NodeRecorder:
 
     # -- end -------------------------------------------------------------------------------------
     def finish(self, node) -> None:
-        if hasattr(node, "trace_rows"):
+        if hasattr(node, "world"):  # the plant node; the ECU node has none
             self._flush_plant(node, final=True)
         else:
             self._flush_ecu(node, final=True)

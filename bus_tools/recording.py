@@ -20,8 +20,8 @@ Entities carry their unit in their last path element (``vehicle/vx_mps``, ``comm
 units. See ``SIGNALS`` and ``DERIVED`` for the full list, ``SCENE_*`` for the 2D scene.
 
 Logging is columnar (``rr.send_columns``, one call per entity per chunk): call ``log_columns``
-with whatever columns a process has (any subset of the closed loop's ``TRACE_FIELDS`` plus the
-bus counters) every 100 ms of simulation or once at the end; nothing here is per-row.
+with whatever columns a process has (any subset of the trace's fields, ``bus_tools.core.trace``,
+plus the bus counters) every 100 ms of simulation or once at the end; nothing here is per-row.
 
 Usage analytics: rerun 0.41 has no ``RERUN_ANALYTICS`` switch; its analytics pipeline (in the
 viewer) is off when the user config says ``analytics_enabled: false`` (``rerun analytics
@@ -51,6 +51,8 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+
+from .core.tick import TICK_S
 
 log = logging.getLogger(__name__)
 
@@ -431,7 +433,7 @@ def _index_arrays(cols: Mapping[str, np.ndarray]) -> list[tuple[str, np.ndarray]
     time_s = cols.get("time_s")
     tick = cols.get("tick")
     if time_s is None and tick is not None:
-        time_s = tick * 1e-3
+        time_s = tick * TICK_S
     if tick is None and time_s is not None:
         tick = time_s * 1e3
     if time_s is None:
@@ -565,7 +567,7 @@ def log_columns(rec: rr.RecordingStream, columns: Mapping[str, Any], *,
                          f"{ {k: len(v) for k, v in cols.items()} }")
     lengths.pop()
     if "time_s" not in cols and "tick" in cols:
-        cols["time_s"] = cols["tick"] * 1e-3  # the plant's 1 ms tick
+        cols["time_s"] = cols["tick"] * TICK_S
     index_arrays = _index_arrays(cols)
     if index_arrays is None:
         raise ValueError("log_columns needs a time_s or tick column for the timelines")
@@ -788,7 +790,7 @@ def log_scene_columns(rec: rr.RecordingStream, columns: Mapping[str, Any], scena
     """
     cols = _as_columns(columns)
     if "time_s" not in cols and "tick" in cols:
-        cols["time_s"] = cols["tick"] * 1e-3
+        cols["time_s"] = cols["tick"] * TICK_S
     if not all(k in cols for k in ("s", "e", "dpsi", "time_s")) or len(cols["s"]) == 0:
         log.debug("scene not logged: needs s, e, dpsi and time_s")
         return 0
@@ -966,7 +968,7 @@ def activation_time_s(columns: Mapping[str, Any], start_s_m: float) -> float | N
     s = np.asarray(columns.get("s", []), dtype=float)
     t = columns.get("time_s")
     if t is None and "tick" in columns:
-        t = np.asarray(columns["tick"], dtype=float) * 1e-3
+        t = np.asarray(columns["tick"], dtype=float) * TICK_S
     if t is None or len(s) == 0:
         return None
     hit = np.nonzero(s >= start_s_m)[0]

@@ -46,9 +46,10 @@ import os
 import threading
 from pathlib import Path
 
+from .core.tick import TICK_US
+
 log = logging.getLogger(__name__)
 
-TICK_US = 1000.0
 MAX_LATE_FRACTION = 0.05
 """Late commands: at most this share of the ticks (a tenth of the zero-order hold's own
 half-tick mean delay)."""

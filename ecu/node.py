@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from bus_tools.bus import open_bus
+from bus_tools.core.tick import REFERENCE_PERIOD_TICKS, STATUS_PERIOD_TICKS, TICK_NS, TICK_S
+from bus_tools.core.trace import ECU_FIELDS, Trace, controller_values
 from bus_tools.errors import NodeError
 from bus_tools.node_bus import NodeBus
 
@@ -36,11 +38,6 @@ from .planner import MotionPlanner
 
 log = logging.getLogger(__name__)
 
-ECU_TRACE_FIELDS = (
-    "tick", "time_s", "s", "steer_rate", "T_1", "T_2", "T_3", "T_4",
-    "av_ref", "a_perp_ref", "sigma_ref", "theta_s", "lambda", "mz_des", "mz_est",
-    "alpha_star_r", "alpha_des_r", "alpha_des_1", "alpha_des_2", "plan_id",
-)
 _STATUS_CODES = {"solved": 0, "failed": 1, "late": 2, "handover_braking": 3,
                  "max_iterations": 4, "infeasible": 5}
 
@@ -63,9 +60,9 @@ class EcuSettings:
     """In safe state, exit when the plant has said nothing for this long."""
     announce_period_ms: float = 100.0
     """ECU_STATUS period while waiting for the plant."""
-    reference_period_ticks: int = 10
+    reference_period_ticks: int = REFERENCE_PERIOD_TICKS
     """ECU_REFERENCE every this many state frames (100 Hz)."""
-    status_period_ticks: int = 100
+    status_period_ticks: int = STATUS_PERIOD_TICKS
     """ECU_STATUS every this many state frames while running."""
     stop_at_s_m: float | None = None
     """Fault injection: the ECU stops dead when a state frame reports s beyond this."""
@@ -88,7 +85,7 @@ class EcuSettings:
 class EcuResult:
     """What the ECU node leaves behind."""
 
-    trace_rows: list = field(default_factory=list)
+    trace: Trace = field(default_factory=lambda: Trace(ECU_FIELDS))
     records: list = field(default_factory=list)
     plans: list = field(default_factory=list)
     first_plan: object = None
@@ -98,10 +95,7 @@ class EcuResult:
     mode: str = "unknown"
 
     def columns(self) -> dict[str, np.ndarray]:
-        if not self.trace_rows:
-            return {name: np.zeros(0) for name in ECU_TRACE_FIELDS}
-        array = np.asarray(self.trace_rows, dtype=float)
-        return {name: array[:, i] for i, name in enumerate(ECU_TRACE_FIELDS)}
+        return self.trace.columns()
 
 
 def _status_code(record) -> int:
@@ -171,7 +165,7 @@ class EcuNode:
     def _on_obstacle(self, sig: dict) -> None:
         if int(sig["present"]):
             self._obstacle = ObstacleKnowledge(sig["from_s"], sig["to_s"], sig["edge"],
-                                               sig["speed_mps"], sig["measured_tick"] * 1e-3)
+                                               sig["speed_mps"], sig["measured_tick"] * TICK_S)
         else:
             self._obstacle = None
         if self.controller is not None:
@@ -231,7 +225,7 @@ class EcuNode:
         if self.controller is None:
             self._ensure_controller("lockstep")
         controller = self.controller
-        dt_s = 1e-3 if self._last_tick is None else max(tick - self._last_tick, 1) * 1e-3
+        dt_s = TICK_S if self._last_tick is None else max(tick - self._last_tick, 1) * TICK_S
         self._last_tick = tick
         meas = Measurement(dpsi=sig["dpsi"], vx=sig["vx"], vy=sig["vy"], r=sig["r"],
                            delta=sig["delta"], vx_dot=sig["vx_dot"], vy_dot=sig["vy_dot"],
@@ -240,7 +234,7 @@ class EcuNode:
         if self._road is None:
             # no road yet: brake straight (the controller needs the road to plan)
             controller.set_road(RoadKnowledge((0.0,), (0.0,), 2.5, -2.5))
-        out = controller.step(tick * 1_000_000, sig["s"], sig["e"], meas, dt_s)
+        out = controller.step(tick * TICK_NS, sig["s"], sig["e"], meas, dt_s)
         steer = _clip(out.steer_rate_radps, -10.0, 10.0)
         torques = [_clip(t, -10000.0, 0.0) for t in out.brake_torque_nm]
         self.nb.send("ECU_COMMAND", {"tick_answered": tick, "steer_rate": steer,
@@ -250,10 +244,8 @@ class EcuNode:
         self._states_seen += 1
         av, a_perp, sigma = controller.last_reference
         plan_id = controller.active.plan_id if controller.active is not None else -1
-        self.result.trace_rows.append((
-            tick, tick * 1e-3, sig["s"], steer, *torques, av, a_perp, sigma, out.theta_s,
-            out.lambda_, out.mz_des, out.mz_est, out.alpha_star_rear, out.alpha_des_rear,
-            *out.alpha_des_front, plan_id))
+        self.result.trace.append((tick, tick * TICK_S, sig["s"], steer, *torques,
+                                  *controller_values(controller.last_reference, out, plan_id)))
         if self._states_seen % self.settings.reference_period_ticks == 0:
             self.nb.send("ECU_REFERENCE", {
                 "theta_s": _clip(out.theta_s, -8, 8), "av": _clip(av, -50, 50),

@@ -1,9 +1,12 @@
-"""The judge: the world's part of the run summary (DESIGN.md), from the plant's own states."""
+"""The judge: the world's part of the run summary (docs/model.md, "The judge"), from the
+plant's own states."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+
+from bus_tools.core.summary import Outcome
 
 from .scenario import Scenario
 
@@ -84,21 +87,25 @@ class Judge:
         self._previous = (s_m, speed)
         self.samples += 1
 
-    def result(self) -> dict:
+    def outcome(self) -> Outcome:
         clearance = self.min_obstacle_clearance_m
         if self.scenario.obstacle is None or math.isinf(clearance):
             clearance = self.min_road_clearance_m if not math.isinf(self.min_road_clearance_m) else 0.0
-        return {
-            "v_at_obstacle_kmh": (None if self.v_at_obstacle_kmh is None
-                                  else float(self.v_at_obstacle_kmh)),
-            "reached_obstacle": self.v_at_obstacle_kmh is not None,
-            "min_obstacle_clearance_m": float(clearance),
-            "max_abs_e_m": float(self.max_abs_e_m),
-            "collision": bool(self.collision),
-            "off_road": bool(self.off_road),
-            "final_speed_kmh": float(self.final_speed_kmh),
-            "max_body_slip_deg": float(self.max_body_slip_deg),
-            "off_road_distance_m": float(self.off_road_distance_m),
-            "off_road_time_s": float(self.off_road_time_s),
-            "max_past_edge_m": float(self.max_past_edge_m),
-        }
+        return Outcome(
+            v_at_obstacle_kmh=(None if self.v_at_obstacle_kmh is None
+                               else float(self.v_at_obstacle_kmh)),
+            reached_obstacle=self.v_at_obstacle_kmh is not None,
+            min_obstacle_clearance_m=float(clearance),
+            max_abs_e_m=float(self.max_abs_e_m),
+            collision=bool(self.collision),
+            off_road=bool(self.off_road),
+            final_speed_kmh=float(self.final_speed_kmh),
+            max_body_slip_deg=float(self.max_body_slip_deg),
+            off_road_distance_m=float(self.off_road_distance_m),
+            off_road_time_s=float(self.off_road_time_s),
+            max_past_edge_m=float(self.max_past_edge_m),
+        )
+
+    def result(self) -> dict:
+        """The outcome's fields as the summary's keys."""
+        return asdict(self.outcome())

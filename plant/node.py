@@ -26,13 +26,15 @@ import gc
 import logging
 import math
 import os
-import statistics
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from bus_tools.bus import describe, open_bus
+from bus_tools.core.summary import PlansSummary, RunSummary
+from bus_tools.core.tick import PERCEPTION_PERIOD_TICKS, STATUS_PERIOD_TICKS
+from bus_tools.core.trace import PLANT_FIELDS, RX_MESSAGES, Trace, vehicle_values
 from bus_tools.errors import NodeError
 from bus_tools.node_bus import NodeBus
 
@@ -41,17 +43,6 @@ from .world import World
 
 log = logging.getLogger(__name__)
 
-PLANT_TRACE_FIELDS = (
-    "tick", "time_s", "s", "e", "dpsi", "vx", "vy", "r", "delta",
-    "omega_1", "omega_2", "omega_3", "omega_4", "alpha_1", "alpha_2", "alpha_3", "alpha_4",
-    "Fz_1", "Fz_2", "Fz_3", "Fz_4", "vx_dot", "vy_dot",
-    "steer_rate", "T_1", "T_2", "T_3", "T_4", "obstacle_edge", "latency_us", "command_age_ticks",
-    "tick_jitter_us", "frames_received", "rejected",
-    *(f"rx_{name}" for name in ("ECU_COMMAND", "ECU_REFERENCE", "ECU_PLAN_DIAG", "ECU_STATUS")),
-)
-RX_MESSAGES = ("ECU_COMMAND", "ECU_REFERENCE", "ECU_PLAN_DIAG", "ECU_STATUS")
-PERCEPTION_PERIOD_TICKS = 20
-STATUS_PERIOD_TICKS = 100
 FALLBACK_BRAKE_SHARE = 0.8
 INTEGRATION_MARGIN_NS = 150_000
 """Real time: a tick takes commands up to its next deadline minus this (time to integrate)."""
@@ -87,16 +78,18 @@ class PlantSettings:
 
 @dataclass
 class PlantResult:
-    summary: dict
-    trace_rows: list = field(default_factory=list)
+    run_summary: RunSummary
+    trace: Trace = field(default_factory=lambda: Trace(PLANT_FIELDS))
     plan_diagnostics: list = field(default_factory=list)
     ecu_reference_rows: list = field(default_factory=list)
 
+    @property
+    def summary(self) -> dict:
+        """The run summary's JSON object (``bus_tools.core.summary``)."""
+        return self.run_summary.to_dict()
+
     def columns(self) -> dict[str, np.ndarray]:
-        if not self.trace_rows:
-            return {name: np.zeros(0) for name in PLANT_TRACE_FIELDS}
-        array = np.asarray(self.trace_rows, dtype=float)
-        return {name: array[:, i] for i, name in enumerate(PLANT_TRACE_FIELDS)}
+        return self.trace.columns()
 
 
 def state_signals(s) -> dict:
@@ -145,7 +138,7 @@ class PlantNode:
         self.recorder = recorder
         self.world = World(scenario)
         self.world.model.prepare()
-        self.trace_rows: list[tuple] = []
+        self.trace = Trace(PLANT_FIELDS)
         self.plan_diagnostics: list[dict] = []
         self.reference_rows: list[tuple] = []
         self.latencies_us: list[float] = []
@@ -250,9 +243,8 @@ class PlantNode:
         u = self.world.u
         obs = self.world.observe_obstacle()
         accepted = self.nb.parser.accepted
-        self.trace_rows.append((
-            s.tick, self.world.time_s, s.s, s.e, s.dpsi, s.vx, s.vy, s.r, s.delta, *s.omega,
-            *s.alpha, *s.fz, s.vx_dot, s.vy_dot, u[0], u[1], u[2], u[3], u[4],
+        self.trace.append((
+            s.tick, self.world.time_s, *vehicle_values(s), u[0], u[1], u[2], u[3], u[4],
             obs.edge_m if obs else math.nan,
             self._latency_of_last if self._last_command_tick == s.tick else math.nan,
             s.tick - self._last_command_tick, self._last_jitter_us,
@@ -445,48 +437,40 @@ class PlantNode:
                 log.debug("could not send the final PLANT_STATUS", exc_info=True)
             self.result = PlantResult(self._summary(status, error, time.perf_counter() - wall_start,
                                                     run_wall),
-                                      self.trace_rows, self.plan_diagnostics,
+                                      self.trace, self.plan_diagnostics,
                                       self.reference_rows)
         return self.result
 
-    def _summary(self, status: str, error: str | None, wall_s: float, run_wall_s: float) -> dict:
+    def _summary(self, status: str, error: str | None, wall_s: float, run_wall_s: float
+                 ) -> RunSummary:
         plans = self.plan_diagnostics
-        solve = [p["solve_ms"] for p in plans if str(p["status"]) != "late"]
         lat = self.latencies_us
-        judge = self.world.judge.result()
-        summary = {
-            "scenario": self.scenario.name, "mode": self.settings.mode,
-            "interface": str(self.bus_config.get("interface", "?")),
-            "channel": str(self.bus_config.get("channel", "?")),
-            **judge,
-            "plans": {"count": len(plans),
-                      "solve_ms_median": float(statistics.median(solve)) if solve else 0.0,
-                      "solve_ms_max": float(max(solve)) if solve else 0.0,
-                      "missed": int(sum(1 for p in plans if int(p["missed"]))),
-                      "failed": int(sum(1 for p in plans
-                                        if str(p["status"]) not in ("solved", "late")))},
-            "bus": {**self.nb.stats(), "command_timeouts": self.command_timeouts,
-                    "late_commands": self.late_commands,
-                    "latency_us_p50": _percentile(lat, 50), "latency_us_p99": _percentile(lat, 99),
-                    "latency_samples": len(lat), "state_resends": self.state_resends,
-                    "duplicate_answers": self.duplicate_answers},
-            "ticks": self.world.tick,
-            "sim_time_s": self.world.time_s, "wall_time_s": wall_s,
-            "realtime_factor": self.world.time_s / run_wall_s if run_wall_s > 0 else 0.0,
-            "fallback_engaged": self.fallback is not None,
-            "fallback": self.fallback,
-            "end_reason": self.world.end_reason or ("max_ticks" if status == "finished" else
-                                                    (error or status)),
-            "status": status, "ecu_state": self.ecu_state, "scheduling": self.scheduling,
-        }
-        from bus_tools.timing import verdict
-        summary["timing"] = verdict(self.settings.mode, self.timing(), None)
+        bus = {**self.nb.stats(), "command_timeouts": self.command_timeouts,
+               "late_commands": self.late_commands,
+               "latency_us_p50": _percentile(lat, 50), "latency_us_p99": _percentile(lat, 99),
+               "latency_samples": len(lat), "state_resends": self.state_resends,
+               "duplicate_answers": self.duplicate_answers}
         if self.jitter_us:
-            summary["bus"]["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)
-            summary["bus"]["tick_jitter_us_p99"] = _percentile(self.jitter_us, 99)
-        if error:
-            summary["error"] = error
-        return summary
+            bus["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)
+            bus["tick_jitter_us_p99"] = _percentile(self.jitter_us, 99)
+        from bus_tools.timing import verdict
+        return RunSummary(
+            scenario=self.scenario.name, mode=self.settings.mode,
+            interface=str(self.bus_config.get("interface", "?")),
+            channel=str(self.bus_config.get("channel", "?")),
+            outcome=self.world.judge.outcome(),
+            plans=PlansSummary.of(
+                (p["solve_ms"] for p in plans if str(p["status"]) != "late"), count=len(plans),
+                missed=sum(1 for p in plans if int(p["missed"])),
+                failed=sum(1 for p in plans if str(p["status"]) not in ("solved", "late"))),
+            bus=bus, ticks=self.world.tick,
+            sim_time_s=self.world.time_s, wall_time_s=wall_s,
+            realtime_factor=self.world.time_s / run_wall_s if run_wall_s > 0 else 0.0,
+            fallback_engaged=self.fallback is not None, fallback=self.fallback,
+            end_reason=self.world.end_reason or ("max_ticks" if status == "finished" else
+                                                 (error or status)),
+            status=status, ecu_state=self.ecu_state, scheduling=self.scheduling,
+            timing=verdict(self.settings.mode, self.timing(), None), error=error or None)
 
 
 def run_plant(bus_config: dict, scenario: Scenario, settings: PlantSettings, recorder=None

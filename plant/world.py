@@ -12,14 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus_tools.core.tick import TICK_NS
+
 from .judge import Judge
 from .model import IDX, N_INPUTS, OUT, PlantModel, initial_state
 from .scenario import Scenario, ScenarioError
 
 log = logging.getLogger(__name__)
-
-TICK_NS = 1_000_000
-"""The plant's fixed tick for the outside world: 1 ms."""
 
 MAX_BRAKE_TORQUE_NM = 6000.0
 """Brake torques are clipped to [-MAX_BRAKE_TORQUE_NM, 0] (the actuator's range)."""

@@ -79,15 +79,18 @@ def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
     before = thread_schedstat()
     if before is None:
         pytest.skip("no /proc/.../schedstat on this kernel (CONFIG_SCHED_INFO)")
-    end = time.perf_counter() + 0.05
-    while time.perf_counter() < end:
+    # spin for 50 ms of this thread's CPU time (not wall time: a busy host may give a thread
+    # only part of a CPU); schedstat counts the same time on the CPU
+    cpu_start = time.thread_time()
+    while time.thread_time() - cpu_start < 0.05:
         pass
     after = thread_schedstat()
-    assert after[0] - before[0] >= 40e6  # 50 ms of spinning, on a CPU for at least 40
+    assert after[0] - before[0] >= 45e6
     assert process_schedstat(os.getpid())[0] >= after[0]
     child = subprocess.Popen([sys.executable, "-c",
-                              "import sys, time\nend = time.time() + float(sys.argv[1])\n"
-                              "while time.time() < end: pass\ntime.sleep(30)",
+                              "import sys, time\n"
+                              "while time.process_time() < float(sys.argv[1]): pass\n"
+                              "time.sleep(30)",
                               "0.2", "moose-hil-planner-probe"])
     try:
         deadline = time.monotonic() + 10
@@ -95,7 +98,9 @@ def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
             time.sleep(0.01)
         assert child_pids("moose-hil-planner-probe") == [child.pid]
         watch = PlannerWatch(child.pid)
-        time.sleep(0.4)  # the child spins for 0.2 s of it
+        # the child spins until it has had 0.2 s of CPU, however long a busy host takes
+        while process_schedstat(child.pid)[0] < 0.2e9 and time.monotonic() < deadline + 20:
+            time.sleep(0.02)
         cpu, waited = watch.interval()
         assert cpu > 50.0 and waited >= 0.0
     finally:
