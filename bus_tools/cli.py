@@ -1,4 +1,4 @@
-"""moose-hil: one command line entry point with subcommands (the DESIGN.md contract).
+"""moose-hil: one command line entry point with subcommands (a contract: the README).
 
     moose-hil run        ECU and plant as two processes (plus the bus recorder), one summary
     moose-hil plant      the vehicle node            moose-hil ecu    the controller node

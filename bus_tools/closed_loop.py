@@ -1,4 +1,4 @@
-"""The in-process closed loop: plant <-> controller at 1 kHz, no bus (issue 3's runner).
+"""The in-process closed loop: plant <-> controller at 1 kHz, no bus (docs/controller.md).
 
 The ECU side gets only what the bus would give it: the vehicle sample each tick, the road once
 and the obstacle observation every ``perception_period_ticks`` (as the plant's perception frames

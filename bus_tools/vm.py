@@ -1,7 +1,7 @@
 """Run a command on real SocketCAN (vcan0, CAN FD) inside a small QEMU virtual machine.
 
-For kernels without SocketCAN (``CONFIG_CAN`` not set). The recipe (DESIGN.md, "Real vcan0
-on a kernel without CAN"): Debian's ``linux-image-amd64`` kernel, fetched with
+For kernels without SocketCAN (``CONFIG_CAN`` not set). The recipe (seen working
+on this project's machines): Debian's ``linux-image-amd64`` kernel, fetched with
 ``apt-get download`` and unpacked with ``dpkg -x`` (never installed); an initramfs of a
 static busybox plus the virtio, 9p and CAN modules; the host's root file system shared
 read-only over 9p and used as the guest's root through ``chroot``, so the guest runs the

@@ -3,7 +3,7 @@
 Pure with respect to time: every call gets the simulation time (integer nanoseconds) and the
 vehicle sample; the only clock read is the planner's measurement of its own solve time.
 
-Schedule (EQUATIONS.md section 2, "Solving and replanning"):
+Schedule (docs/controller.md, the replanning schedule; the paper's Section 3.2):
 - the obstacle is detected at the first sample with an obstacle known (the paper: s = 0, t = 0);
 - for the first 2 m: straight-line maximum braking; the first plan, for start s0 + 2, is solved
   from a start state predicted with maximum straight-line braking;
@@ -11,8 +11,8 @@ Schedule (EQUATIONS.md section 2, "Solving and replanning"):
   predicted with (8) and the active plan's inputs; it becomes active when the car reaches ss;
 - ``synchronous`` (lockstep and the in-process runner): the solve happens at the trigger and the
   plan is used at ss whatever its measured time; a solve longer than the budget (the time to
-  drive 2 m) is reported as missed. Otherwise (real time) the solve runs on a worker thread
-  (CasADi releases the GIL in IPOPT) and a plan not ready at ss is missed: the previous plan
+  drive 2 m) is reported as missed. Otherwise (real time) the solve runs on a worker (a thread
+  or a planner process, ``planner_worker``) and a plan not ready at ss is missed: the previous plan
   stays in use, as in the paper, until the late plan is ready (taken if the car has not yet
   reached the next start, still counted as missed);
 - a plan that fails leaves the previous one in use; past the end of every plan, braking;
@@ -86,11 +86,11 @@ class ControllerSettings:
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
     kind: str = "paper"
-    """Which controller: ``paper`` (the planner and follower of EQUATIONS.md sections 2-3);
+    """Which controller: ``paper`` (the planner and follower of docs/controller.md);
     ``aeb``: the baseline every new car has, straight-line braking at the friction limit from
     detection through the same follower (av = -mu_hat g, a_perp = 0: theta_s = 180 deg, step
     10's brake torques), never planning and never steering (steering rate 0); ``robust``: the
-    paper's planner and follower with two changes (docs/campaign.md): where braking alone stops
+    paper's planner and follower with two changes (docs/controller.md): where braking alone stops
     the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
     deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
     solving at the

@@ -1,4 +1,4 @@
-"""The acceleration follower (EQUATIONS.md section 3, the paper's Section 4), all ten steps.
+"""The acceleration follower (docs/controller.md; the paper's Section 4), all ten steps.
 
 Runs on every state sample (1 kHz). Pure code: the step takes the sample, the plan's reference at
 the car's s, the time step, and its small explicit state (lambda, three filter states, the last

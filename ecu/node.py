@@ -4,7 +4,8 @@ Loop: announce itself (ECU_STATUS ready) until the plant starts; learn the road 
 the obstacle (ENV_OBSTACLE); answer every PLANT_STATE with an ECU_COMMAND that echoes the tick;
 publish the plan diagnostics (ECU_PLAN_DIAG) per plan and the reference (ECU_REFERENCE) at
 100 Hz. The mode comes from the plant's PLANT_STATUS: in lockstep the planner solves in this
-thread (deterministic: the plant waits), in real time on a worker thread.
+thread or on a worker thread it waits for (deterministic: the plant waits), in real time in a
+planner process of its own (docs/bus.md, the node loops).
 
 Safe state: when no valid PLANT_STATE arrives for ``state_timeout_ms`` the ECU stops commanding
 (no ECU_COMMAND at all) and reports ``safe_state`` in ECU_STATUS. It does not keep sending the

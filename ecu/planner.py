@@ -1,10 +1,10 @@
-"""The receding-horizon motion planner (EQUATIONS.md section 2, the paper's Section 3).
+"""The receding-horizon motion planner (docs/controller.md; the paper's Section 3).
 
 The particle model (8) in road-aligned coordinates with distance s as the independent variable,
 state x = [e, sigma, w] (w = v^2), input u = [av, a_perp]; the NLP (12) with forward Euler over
 N = 50 intervals of a 30 m horizon, multiple shooting, margin penalties (10) and the friction
-slack mu (11). ``cmu (mu - mu_hat)^2`` is counted once, outside the sum over i (EQUATIONS.md
-allows either reading; the other only scales the weight by N + 1).
+slack mu (11). ``cmu (mu - mu_hat)^2`` is counted once, outside the sum over i (the paper's
+(12a) allows either reading; the other only scales the weight by N + 1).
 
 The solver is built once (``MotionPlanner.__init__``) as a parametric CasADi ``nlpsol``:
 parameters are the start state x_s and curvature/emin/emax at the N + 1 nodes; e's drivable
@@ -68,7 +68,7 @@ class PlannerParams:
     """A new plan every this many metres; also the lead distance of the start-state prediction."""
     c_bound: float = 1e6
     """Weight of the exact (L1) penalty on violations of (12c) in the best-effort problem
-    (beyond the paper; EQUATIONS.md section 2): per metre and node. Far above what the
+    (beyond the paper; docs/controller.md): per metre and node. Far above what the
     objective (sum of w, the margin penalties (10)) pays for keeping a bound at mu ~ mu_hat,
     far below what c_mu (11) charges for a friction the car does not have: a best-effort plan
     brakes and steers back at mu ~ mu_hat and leaves (12c) violated only where it must."""

@@ -1,5 +1,5 @@
-"""The ECU's safety net around the paper's controller (beyond the paper; EQUATIONS.md sections
-2-3 name what it watches): is the car still on its plan, and what it does without one.
+"""The ECU's safety net around the paper's controller (beyond the paper; docs/controller.md,
+the safety net): is the car still on its plan, and what it does without one.
 
 Pure functions of the measured state, the plan and the road; time is an argument.
 
@@ -7,7 +7,7 @@ Pure functions of the measured state, the plan and the road; time is an argument
   angle of the velocity to the path, as in (8)), speed and the time since the plan became
   active are compared with the plan at the car's s; a car that stops advancing in s falls
   behind the plan's schedule (7) and so leaves it too.
-- ``fallback_reference``: without a valid plan the follower (section 3) gets a reference that
+- ``fallback_reference``: without a valid plan the follower gets a reference that
   brakes at the friction limit while steering to hold the road: the direction of the
   acceleration is chosen like (20)-(21), with a lateral part from a law on sigma and e that
   the particle model (8) inverts, and a braking part that never falls below

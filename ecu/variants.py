@@ -1,12 +1,12 @@
 """The controllers the ECU can run, and the ECU's friction estimate.
 
-- ``paper``: the planner (12) and follower of EQUATIONS.md sections 2-3, Tables 3 and 4 as
+- ``paper``: the planner (12) and follower of docs/controller.md, Tables 3 and 4 as
   printed. The default.
 - ``aeb``: the baseline every new car has: straight-line braking at the friction limit from
   detection, never steering (``ControllerSettings.kind``).
 - ``robust``: the paper's, but braking alone where it stops the car short of the obstacle, and
   the first plan from detection instead of after 2 m of straight braking (in lockstep and in
-  process; docs/campaign.md).
+  process; docs/controller.md, the controller variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road

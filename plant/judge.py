@@ -1,4 +1,5 @@
-"""The judge: the world's part of the run summary (DESIGN.md), from the plant's own states."""
+"""The judge: the world's part of the run summary (docs/model.md, "The judge"), from the
+plant's own states."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The double-track evaluation model of the paper (EQUATIONS.md section 4), built with CasADi.
+"""The double-track evaluation model of the paper (docs/model.md; the paper's Section 6), built
+with CasADi.
 
 The 19 variables of Table 1: 15 differential states
 
@@ -93,7 +94,7 @@ def _rhs(params: VehicleParams, x, u, kappa_road, friction=1.0):
     fxu, fyu, fvxu, fvyu, slip, alpha_dot = [], [], [], [], [], []
     for i in range(4):
         lx, ly = p.lx_m[i], p.ly_m[i]
-        # wheel velocities (40)-(41); (41) with (vx - r ly_i), see EQUATIONS.md note
+        # wheel velocities (40)-(41); (41) with (vx - r ly_i), a misprint: docs/model.md
         vxi = (vx - r * ly) * ca.cos(wheel_delta[i]) + (vy + r * lx) * ca.sin(wheel_delta[i])
         vyi = (vy + r * lx) * ca.cos(wheel_delta[i]) - (vx - r * ly) * ca.sin(wheel_delta[i])
         vxi_safe = ca.fmax(vxi, _MIN_SLIP_SPEED_MPS)
@@ -127,9 +128,9 @@ def _rhs(params: VehicleParams, x, u, kappa_road, friction=1.0):
     fy_w = [fyu[i] * fz[i] for i in range(4)]
     fvx = [fvxu[i] * fz[i] for i in range(4)]
     fvy = [fvyu[i] * fz[i] for i in range(4)]
-    chassis_fx = sum(fvx) - drag_x                                                  # (51)
-    chassis_fy = sum(fvy) - drag_y                                                  # (52)
-    chassis_mz = sum(p.lx_m[i] * fvy[i] - p.ly_m[i] * fvx[i] for i in range(4))     # (53)
+    chassis_fx = sum(fvx) - drag_x                                                  # (52)
+    chassis_fy = sum(fvy) - drag_y                                                  # (53)
+    chassis_mz = sum(p.lx_m[i] * fvy[i] - p.ly_m[i] * fvx[i] for i in range(4))     # (54)
 
     vx_dot = chassis_fx / p.mass_kg + r * vy                                        # (61)
     vy_dot = chassis_fy / p.mass_kg - r * vx                                        # (60)
@@ -331,7 +332,7 @@ class PlantModel:
 def initial_state(speed_mps: float, params: VehicleParams = VehicleParams(),
                   kappa_per_m: float = 0.0, friction: float = 1.0) -> np.ndarray:
     """On the centre line, heading along the road, wheels rolling freely at ``speed_mps``
-    (EQUATIONS.md section 5).
+    (docs/model.md, the initial state; the paper's Section 7).
 
     On a road that is already curved at s = 0 (``kappa_per_m`` != 0) the car is in steady
     cornering there, as a car that has been following that road is: yaw rate r = kappa v, the

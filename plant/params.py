@@ -1,4 +1,4 @@
-"""Vehicle parameters of the evaluation model (EQUATIONS.md section 4, the paper's Table 2)."""
+"""Vehicle parameters of the evaluation model (docs/model.md; the paper's Table 2)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ GRAVITY_MPS2 = 9.81
 
 @dataclass(frozen=True)
 class TyreParams:
-    """Magic Formula coefficients of one axle (EQUATIONS.md (44)-(49))."""
+    """Magic Formula coefficients of one axle (the paper's (44)-(49), docs/model.md)."""
 
     mux: float
     """Peak longitudinal friction coefficient."""
@@ -64,7 +64,7 @@ class VehicleParams:
     relaxation_length_m: float = 0.3
     """Tyre relaxation length sigma_r of the slip-angle dynamics (42)."""
     drag_coefficient_kg_per_m: float = 0.36
-    """Aerodynamic drag KD: drag force KD v^2 (counted once, EQUATIONS.md note on (52)-(53))."""
+    """Aerodynamic drag KD: drag force KD v^2 (counted once: docs/model.md, (52)-(53))."""
     half_track_m: float = 0.8
     """Half track width w (also the ly of each wheel)."""
     lx_m: tuple[float, float, float, float] = (1.3, 1.3, -1.5, -1.5)

@@ -1,4 +1,5 @@
-"""Scenarios (EQUATIONS.md section 5): the road, the obstacle and how the run ends.
+"""Scenarios (docs/model.md; the paper's Section 5, (39)): the road, the obstacle and how the
+run ends.
 
 A scenario is a built-in name (``straight``, ``left``, ``right``, ``moving``) or a TOML file:
 

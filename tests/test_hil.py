@@ -50,7 +50,7 @@ def run_cross_process(tmp_path: Path, name: str, mode: str = "lockstep", *extra:
 
 
 def check_agrees(bus_summary: dict, reference: dict) -> None:
-    # encoding on the bus must not change the manoeuvre (issue 4: within 0.5 km/h)
+    # encoding on the bus must not change the manoeuvre (docs/bus.md: within 0.5 km/h)
     assert bus_summary["v_at_obstacle_kmh"] == pytest.approx(reference["v_at_obstacle_kmh"],
                                                              abs=0.5)
     assert bus_summary["min_obstacle_clearance_m"] == pytest.approx(
@@ -80,7 +80,7 @@ class TestUdpMulticastTwoProcesses:
         assert summary["interface"] == "udp_multicast"
         assert summary["ecu"]["planner_backend"] == "ipopt"  # auto: the paper's, in lockstep
         assert summary["processes"] == {"plant_exit": 0, "ecu_exit": 0}
-        # the contract of DESIGN.md
+        # the summary's contract (the README)
         for key in ("scenario", "mode", "interface", "channel", "v_at_obstacle_kmh",
                     "min_obstacle_clearance_m", "max_abs_e_m", "collision", "off_road",
                     "final_speed_kmh", "max_body_slip_deg", "sim_time_s", "wall_time_s"):

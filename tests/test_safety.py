@@ -36,7 +36,7 @@ def straight_plan(v0: float = 20.0, e0: float = 0.0, start_s: float = 10.0) -> P
 
 
 def case(speed_kmh, obstacle_from_m, edge_m, kappa, half_width_m) -> Scenario:
-    """A cell of the issue's grid: constant curvature, a standing obstacle 2 m long."""
+    """A cell of the grid144 sweep: constant curvature, a standing obstacle 2 m long."""
     return Scenario(f"v{speed_kmh:g}-d{obstacle_from_m:g}-e{edge_m:g}-k{kappa:g}-w{half_width_m:g}",
                     initial_speed_kmh=speed_kmh, road_half_width_m=half_width_m,
                     curvature=(CurvatureSegment(0.0, kappa),),
@@ -173,7 +173,7 @@ def test_without_any_plan_the_fallback_holds_a_right_curve_and_stops():
 
 
 def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_away():
-    """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m (the issue's runaway:
+    """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m (the grid's runaway:
     followed a plan that needs mu 2.4 at 22 m, drove 186 m off the road on its tick limit).
     Now the plan is dropped when the car leaves the road, the fallback brakes at the friction
     limit and turns back, and the run ends stopped, less than 2 m past the edge."""
@@ -208,8 +208,8 @@ def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
 
 
 @pytest.mark.parametrize("cell, past_edge_m", [
-    ((80.0, 16.0, 1.6, 0.0, 3.0), 2.0),     # the issue's runaway: 186 m off the road
-    ((70.0, 16.0, 1.6, 0.005, 2.5), 2.0),   # the issue's curve: left the road by 5 m
+    ((80.0, 16.0, 1.6, 0.0, 3.0), 2.0),     # the grid's runaway: 186 m off the road
+    ((70.0, 16.0, 1.6, 0.005, 2.5), 2.0),   # the grid's curve: left the road by 5 m
     ((80.0, 24.0, 1.3, -0.005, 3.0), 0.0),  # the hand-over's braking along the path: 3.7 m
     ((90.0, 16.0, 1.6, -0.005, 3.0), 4.0),  # hits the moose at 76 km/h: was 21 m off at 50 m
 ])
