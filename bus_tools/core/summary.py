@@ -3,7 +3,7 @@
 The in-process loop, the plant node (lockstep or real time) and the launcher (``moose-hil
 run``, which adds what only it knows: both processes, the ECU's view, the outputs written)
 all build a ``RunSummary``; ``to_dict`` gives the JSON object that ``--summary PATH`` writes
-and that the campaign, the bench and the tests read (docs/bus.md, "The run summary"). The
+and that the campaign, the bench and the tests read (docs/bus.md, "The tick, the trace and the run summary"). The
 contract's keys are at the top level: the scenario and the bus, the judge's outcome
 (``Outcome``), ``plans`` (``PlansSummary``), the times and why the run ended. Everything else a
 run knows is optional and appears only when that run knows it.
@@ -79,7 +79,7 @@ class PlansSummary:
 
 @dataclass
 class RunSummary:
-    """One run, whichever way it ran. ``to_dict`` is the JSON contract (DESIGN's "--summary")."""
+    """One run, whichever way it ran. ``to_dict`` is the JSON contract (the ``--summary`` contract)."""
 
     scenario: str
     """The scenario's name."""

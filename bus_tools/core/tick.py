@@ -2,7 +2,7 @@
 
 One constant for every layer. It is the cycle time of ``PLANT_STATE`` and ``ECU_COMMAND`` in
 the DBC (``GenMsgCycleTime`` 1 ms); the other periods are the DBC's cycle times of their frames
-in ticks. A test checks every value here against the DBC (docs/bus.md, "Messages").
+in ticks. A test checks every value here against the DBC (docs/bus.md, "The tick, the trace and the run summary").
 """
 
 TICK_NS = 1_000_000

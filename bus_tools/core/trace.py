@@ -1,7 +1,7 @@
 """The per-tick trace: one named schema for every process, kept in preallocated arrays.
 
 The in-process loop, the plant node and the ECU node each record one row per tick. Their
-columns are made of the same groups (docs/bus.md, "The trace"), so that the recording, the
+columns are made of the same groups (docs/bus.md, "The tick, the trace and the run summary"), so that the recording, the
 figures and the tests read every trace by the same names, and the launcher joins the two
 nodes' traces on ``tick``:
 
