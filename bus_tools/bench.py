@@ -210,8 +210,8 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
 
 
 def _two_process_run(scenario: str, mode: str, backend: str) -> dict:
-    from .netns import can_unshare, in_private_netns, private_netns_command
-    from .vcan import socketcan_available, vcan_ready
+    from bus_tools.host.netns import can_unshare, in_private_netns, private_netns_command
+    from bus_tools.host.vcan import socketcan_available, vcan_ready
     with tempfile.TemporaryDirectory() as tmp:
         summary = Path(tmp) / "summary.json"
         moose = [sys.executable, "-m", "bus_tools.cli", "run", "--scenario", scenario, "--mode",

@@ -46,7 +46,7 @@ def resolve_bus_config(interface: str | None = None, channel: str | None = None,
                              f"{', '.join(sorted(can.VALID_INTERFACES))}")
     if not config.get("channel"):
         if config["interface"] == "udp_multicast":
-            from .netns import udp_multicast_bus_kwargs
+            from bus_tools.host.netns import udp_multicast_bus_kwargs
             config.update({k: v for k, v in udp_multicast_bus_kwargs().items()
                            if config.get(k) is None})
         elif config["interface"] in DEFAULT_CHANNELS:
@@ -68,7 +68,7 @@ def open_bus(config: dict) -> can.BusABC:
     """Open the configured bus; failures become errors that name the interface and channel."""
     interface, channel = config.get("interface"), config.get("channel")
     if interface == "udp_multicast" and os.environ.get(ALLOW_HOST_MULTICAST_ENV) != "1":
-        from .netns import in_private_netns, non_private_interfaces
+        from bus_tools.host.netns import in_private_netns, non_private_interfaces
         if not in_private_netns():
             others = ", ".join(non_private_interfaces()) or "none, not even lo"
             raise BusUnavailableError(
@@ -101,7 +101,7 @@ def open_bus(config: dict) -> can.BusABC:
         raise BusUnavailableError(f"cannot open CAN interface {interface!r} channel "
                                   f"{channel!r}: {exc}{hint}") from exc
     if interface == "socketcan":
-        from .vcan import vcan_status
+        from bus_tools.host.vcan import vcan_status
         status = vcan_status(str(channel))
         if " down" in status or "missing" in status:
             bus.shutdown()

@@ -150,7 +150,7 @@ def cmd_busload(args) -> int:
 
 
 def cmd_vcan(args) -> int:
-    from . import vcan
+    from .host import vcan
     if args.action == "status":
         print(vcan.vcan_status(args.channel))
         return 0
@@ -512,8 +512,8 @@ def _self_command() -> list[str]:
 
 
 def cmd_run(args) -> int:
-    from .netns import can_unshare, in_private_netns, private_netns_command
-    from .vcan import socketcan_available, vcan_ready
+    from bus_tools.host.netns import can_unshare, in_private_netns, private_netns_command
+    from bus_tools.host.vcan import socketcan_available, vcan_ready
     _log_paths(args)  # a bad --log is named now, not after the run
     interface_named = bool(args.interface or os.environ.get("CAN_INTERFACE") or
                            os.environ.get("CAN_CONFIG") or args.can_config)
@@ -685,7 +685,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
                           "rejected_by_reason": ecu.get("rejected_by_reason")}
         if "faults" in summary and "faults_applied" in ecu:
             summary["faults"]["ecu"] = ecu["faults_applied"]
-    from .timing import verdict
+    from bus_tools.host.timing import verdict
     summary["timing"] = verdict(summary.get("mode", args.mode),
                                 summary.get("timing", {}).get("plant"),
                                 json.loads(ecu_report.read_text()).get("timing")

@@ -163,7 +163,7 @@ def screenshot_recording(rrd_path: str | os.PathLike, out_png: str | os.PathLike
                 visual_bounds=visual_bounds, time_panel=time_panel, timeline=timeline,
                 max_size=max_size, timeout_s=timeout_s)
     if isolate_network is None:
-        from .netns import can_unshare, in_private_netns
+        from bus_tools.host.netns import can_unshare, in_private_netns
         isolate_network = not in_private_netns() and can_unshare()
     if isolate_network:
         return _in_private_netns(rrd, out, **opts)
@@ -174,7 +174,7 @@ def screenshot_recording(rrd_path: str | os.PathLike, out_png: str | os.PathLike
 def _in_private_netns(rrd: Path, out: Path, *, time_s, width, height, view, solo,
                       visual_bounds, time_panel, timeline, max_size, timeout_s) -> Path:
     """Run this module's command inside a private network namespace (viewer and client)."""
-    from .netns import private_netns_command
+    from bus_tools.host.netns import private_netns_command
     argv = [sys.executable, "-m", "bus_tools.screenshot", str(rrd), str(out),
             "--width", str(width), "--height", str(height), "--timeline", timeline,
             "--timeout-s", str(timeout_s), "--time-panel", time_panel, "--no-isolate"]

@@ -180,7 +180,7 @@ def _planner_thread_init(nice: int) -> None:
     """The planner's worker thread: normal scheduling (it inherits the loop's real-time policy
     otherwise), so the 1 kHz loop always preempts a solve; a late plan is covered by the
     previous one, a late command by nothing."""
-    from bus_tools.realtime import normal_priority
+    from bus_tools.host.realtime import normal_priority
     normal_priority(nice)
 
 

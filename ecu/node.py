@@ -194,7 +194,7 @@ class EcuNode:
         self.planner_backend = solver.backend
         if not synchronous:
             self.nb.defer_log()  # a --log is written after the run, not inside a tick
-            from bus_tools.realtime import raise_priority
+            from bus_tools.host.realtime import raise_priority
             if self.settings.realtime_priority > 0:
                 self.scheduling = raise_priority(self.settings.realtime_priority)
             log.info("ECU loop scheduling: %s", self.scheduling)
@@ -210,7 +210,7 @@ class EcuNode:
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
         if not synchronous:
-            from bus_tools.timing import PlannerWatch, child_pids, thread_schedstat
+            from bus_tools.host.timing import PlannerWatch, child_pids, thread_schedstat
             self._loop_schedstat = thread_schedstat()
             planners = child_pids("multiprocessing") if worker == "process" else []
             if len(planners) == 1:
@@ -271,7 +271,7 @@ class EcuNode:
             # the planner solved exactly this plan since the previous record (bus_tools.timing)
             interval = self._planner_watch.interval()
             if interval is not None:
-                from bus_tools.timing import plan_starved
+                from bus_tools.host.timing import plan_starved
                 record = next((r for r in reversed(records[self._records_sent:])
                                if math.isfinite(r.budget_ms)), records[-1])
                 self._plan_waits.append(interval)
@@ -297,7 +297,7 @@ class EcuNode:
         """What the ECU measured of its own real-time behaviour (None in lockstep)."""
         if self.result.mode != "realtime":
             return None
-        from bus_tools.timing import TICK_US, thread_schedstat
+        from bus_tools.host.timing import TICK_US, thread_schedstat
         response = self._response_us
         waits = self._plan_waits
         out = {"steps": len(response),

@@ -17,18 +17,16 @@ to decide anything here (the node loop decides what a late plan means).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import os
-import shutil
-import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+
+from bus_tools.host.compiler import JIT_FLAGS, NO_COMPILE_ENV, jit_compiler, jit_directory
 
 log = logging.getLogger(__name__)
 
@@ -125,43 +123,6 @@ class SolverSettings:
     about 30 s, later builds take the objects from ccache in under a second; without ccache
     every ECU start would compile). IPOPT spends about 10 % of its time in these functions,
     fatrop about 40 %."""
-
-
-NO_COMPILE_ENV = "MOOSE_HIL_NO_COMPILE"
-JIT_FLAGS = ("-O3",)
-# casadi writes the generated C file into the current directory: builds take turns in a
-# private temporary directory
-_JIT_LOCK = threading.Lock()
-
-
-def jit_compiler(require_ccache: bool = True) -> str | None:
-    """The shell command casadi's JIT compiles with: ``ccache gcc`` (or $CC), None if missing
-    or $MOOSE_HIL_NO_COMPILE is set."""
-    if os.environ.get(NO_COMPILE_ENV):
-        return None
-    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    ccache = shutil.which("ccache")
-    if compiler is None or (require_ccache and ccache is None):
-        return None
-    return f"{ccache} {compiler}" if ccache else compiler
-
-
-@contextlib.contextmanager
-def _jit_directory():
-    """A private temporary directory as the current one while casadi generates and compiles.
-
-    casadi 3.7 has no option for where its JIT writes the generated C (it uses the current
-    directory), so this changes the *process's* working directory for the build (under 1 s
-    from ccache). The nodes build their planners before they open recordings or logs; a
-    library user who builds a planner while another thread works with relative paths should
-    build it first."""
-    with _JIT_LOCK, tempfile.TemporaryDirectory(prefix="moose-hil-jit-") as directory:
-        previous = os.getcwd()
-        os.chdir(directory)
-        try:
-            yield directory
-        finally:
-            os.chdir(previous)
 
 
 def particle_rhs(params: PlannerParams, x, u, kappa):
@@ -516,7 +477,7 @@ class MotionPlanner:
                 name: str = "motion_planner") -> ca.Function:
         if compiler is None:
             return ca.nlpsol(name, plugin, nlp, options)
-        with _jit_directory() as directory:
+        with jit_directory() as directory:
             # the directory goes with its files right after loading (cleanup off: casadi
             # would try again at exit); the loaded library stays mapped
             options = {**options, "jit": True, "compiler": "shell",

@@ -381,7 +381,7 @@ class PlantNode:
                "plan_budget_ms_min": self._plan_budget_ms_min(),
                "scheduling": self.scheduling}
         if self._loop_schedstat is not None:
-            from bus_tools.timing import thread_schedstat
+            from bus_tools.host.timing import thread_schedstat
             now = thread_schedstat()
             if now is not None:
                 out["run_queue_wait_ms"] = (now[1] - self._loop_schedstat[1]) * 1e-6
@@ -399,7 +399,7 @@ class PlantNode:
     def _try_realtime_priority(self) -> None:
         if self.settings.realtime_priority <= 0:
             return
-        from bus_tools.realtime import raise_priority
+        from bus_tools.host.realtime import raise_priority
         self.scheduling = raise_priority(self.settings.realtime_priority)
         log.info("plant loop scheduling: %s", self.scheduling)
 
@@ -417,7 +417,7 @@ class PlantNode:
                 # for milliseconds; the run's few thousand objects are collected afterwards
                 gc.collect()
                 gc.disable()
-                from bus_tools.timing import thread_schedstat
+                from bus_tools.host.timing import thread_schedstat
                 self._loop_schedstat = thread_schedstat()
                 try:
                     self._realtime_loop()
@@ -479,7 +479,7 @@ class PlantNode:
                                                     (error or status)),
             "status": status, "ecu_state": self.ecu_state, "scheduling": self.scheduling,
         }
-        from bus_tools.timing import verdict
+        from bus_tools.host.timing import verdict
         summary["timing"] = verdict(self.settings.mode, self.timing(), None)
         if self.jitter_us:
             summary["bus"]["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)

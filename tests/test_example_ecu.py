@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_tools import netns
+from bus_tools.host import netns
 from bus_tools.framelog import read_log
 
 REPO = Path(__file__).resolve().parents[1]

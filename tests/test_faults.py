@@ -12,7 +12,7 @@ import can
 import pytest
 
 from bus_tools.faults import FaultInjector, FaultSpecError, parse_faults
-from bus_tools.netns import can_unshare, private_netns_command
+from bus_tools.host.netns import can_unshare, private_netns_command
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 needs_netns = pytest.mark.skipif(not can_unshare(),

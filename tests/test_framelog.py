@@ -11,7 +11,7 @@ from pathlib import Path
 import can
 import pytest
 
-from bus_tools import netns
+from bus_tools.host import netns
 from bus_tools.codec import Packer, Parser, load_database
 from bus_tools.framelog import FrameLog, LogFormatError, check_log_path, mf4_available, read_log
 

@@ -13,7 +13,7 @@ import pytest
 
 from bus_tools.bus import resolve_bus_config
 from bus_tools.closed_loop import run_closed_loop
-from bus_tools.netns import can_unshare, private_netns_command
+from bus_tools.host.netns import can_unshare, private_netns_command
 from ecu.node import EcuSettings, run_ecu
 from plant.node import PlantSettings, run_plant
 from plant.scenario import BUILTIN_SCENARIOS

@@ -13,7 +13,7 @@ from pathlib import Path
 import cantools
 import pytest
 
-from bus_tools import vcan, vm
+from bus_tools.host import vcan, vm
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bus_tools import netns  # noqa: E402
+from bus_tools.host import netns  # noqa: E402
 
 N_FRAMES = 20
 
@@ -138,7 +138,7 @@ needs_unshare = pytest.mark.skipif(
 def test_private_netns_has_only_lo_and_multicast_route():
     probe = (
         "import json, os, socket, sys; sys.path.insert(0, sys.argv[1]);"
-        "from bus_tools import netns;"
+        "from bus_tools.host import netns;"
         "print(json.dumps([netns.interfaces(), netns.in_private_netns(),"
         " os.environ.get('MOOSE_HIL_NETNS')]))"
     )
@@ -168,7 +168,7 @@ def test_only_lo_is_private_and_anything_else_is_refused_by_name(monkeypatch):
 USER_NETNS_PROBE = """
 import json, sys
 sys.path.insert(0, sys.argv[1])
-from bus_tools import netns
+from bus_tools.host import netns
 from bus_tools.bus import open_bus
 bus = open_bus(netns.udp_multicast_bus_kwargs())
 bus.shutdown()

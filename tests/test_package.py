@@ -51,7 +51,7 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
             for top in ("ecu", "plant", "bus_tools") for p in (REPO / top).rglob("*.py")
             if p.name != "__init__.py"}
     assert mine <= set(modules), sorted(mine - set(modules))
-    from bus_tools.netns import can_unshare
+    from bus_tools.host.netns import can_unshare
     if not can_unshare():
         pytest.skip("a short run needs a private network namespace (root and unshare)")
     run = _run([moose, "run", "--scenario", "straight", "--until-s", "4", "--summary",
@@ -61,7 +61,7 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
 
 @pytest.mark.slow
 def test_the_launcher_leaves_no_temporary_directory(tmp_path):
-    from bus_tools.netns import can_unshare
+    from bus_tools.host.netns import can_unshare
     if not can_unshare():
         pytest.skip("moose-hil run here needs a private network namespace (root and unshare)")
     tmp = tmp_path / "tmp"

@@ -76,7 +76,8 @@ def test_start_state_prediction_with_braking_follows_v2_minus_2as():
 def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch):
     """SolverSettings.jit compiles the NLP's functions to C: the same iterates to rounding, and
     casadi's generated file does not land in the current directory."""
-    from ecu.planner import SolverSettings, jit_compiler
+    from bus_tools.host.compiler import jit_compiler
+    from ecu.planner import SolverSettings
     if jit_compiler(require_ccache=False) is None:
         pytest.skip("no C compiler (gcc, $CC or cc) for the planner's jit")
     monkeypatch.chdir(tmp_path)

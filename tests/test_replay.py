@@ -13,7 +13,7 @@ import can
 import cantools
 import pytest
 
-from bus_tools import netns
+from bus_tools.host import netns
 from bus_tools.codec import DEFAULT_DBC_PATH, profile5_crc
 from bus_tools.framelog import mf4_available, read_log
 

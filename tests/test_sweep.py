@@ -445,7 +445,7 @@ controller = ["aeb"]
 
 @pytest.mark.slow
 def test_bus_mode_runs_ecu_and_plant_over_a_private_bus_per_run(tmp_path):
-    from bus_tools.netns import can_unshare
+    from bus_tools.host.netns import can_unshare
     if not can_unshare():
         pytest.skip("bus mode needs a private network namespace (root and unshare)")
     text = """

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from bus_tools import netns
-from bus_tools.timing import (PlannerWatch, child_pids, plan_starved, process_schedstat,
-                              thread_schedstat, verdict)
+from bus_tools.host import netns
+from bus_tools.host.timing import (PlannerWatch, child_pids, plan_starved, process_schedstat,
+                                   thread_schedstat, verdict)
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 

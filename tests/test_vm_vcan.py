@@ -1,7 +1,7 @@
 """Real SocketCAN end to end: candump, cansend and python-can's socketcan bus on vcan0 (CAN FD).
 
 Where the host has no usable vcan0 (this kernel has no SocketCAN), the check runs inside the
-QEMU virtual machine of ``bus_tools.vm``; where vcan0 is up with MTU 72, on the host itself.
+QEMU virtual machine of ``bus_tools.host.vm``; where vcan0 is up with MTU 72, on the host itself.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pathlib import Path
 import can
 import pytest
 
-from bus_tools import vcan, vm
+from bus_tools.host import vcan, vm
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,7 +29,7 @@ PROBE = """
 import json, sys
 sys.path.insert(0, {repo!r})
 import can
-from bus_tools import vcan
+from bus_tools.host import vcan
 info = {{"socketcan": vcan.socketcan_available(), "status": vcan.vcan_status("vcan0")}}
 with can.Bus(interface="socketcan", channel="vcan0", fd=True) as bus:
     for arb_id, ext, brs, data in {frames!r}:

@@ -145,7 +145,7 @@ def _run_on_bus(case: Case) -> dict:
     """``moose-hil run`` in lockstep, ECU and plant as two processes on a bus of their own: a
     private network namespace per run (udp_multicast on its ``lo``), so parallel runs never
     hear each other."""
-    from ..netns import can_unshare, private_netns_command
+    from bus_tools.host.netns import can_unshare, private_netns_command
     if not can_unshare():
         raise RuntimeError("bus mode needs a private network namespace per run (root and "
                            "unshare): run the sweep as root, or use mode = \"in-process\"")

@@ -18,7 +18,7 @@ seconds but runs Python roughly 25 times slower than the host.
 
 from __future__ import annotations
 
-from .errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 import contextlib
 import dataclasses

@@ -6,7 +6,7 @@ default) python-can's socketcan bus cannot send FD frames. ``vcan_up`` sets it.
 
 from __future__ import annotations
 
-from .errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 import logging
 import os
@@ -156,8 +156,8 @@ def vcan_up(channel: str = "vcan0") -> list[str]:
                 f"this kernel has no SocketCAN (AF_CAN sockets fail, CONFIG_CAN not set or "
                 f"the can modules missing), so {channel} cannot be made here. On a kernel "
                 f"with CAN run:\n{_render(all_cmds, sudo=True)}\nHere, use the udp_multicast "
-                f"transport inside a private network namespace (bus_tools.netns) or the "
-                f"QEMU virtual machine (bus_tools.vm)."
+                f"transport inside a private network namespace (bus_tools.host.netns) or the "
+                f"QEMU virtual machine (bus_tools.host.vm)."
             )
     done: list[str] = []
     for cmd in cmds:

@@ -22,7 +22,7 @@ Facts about python-can's udp_multicast bus (4.6) that callers must know:
 
 from __future__ import annotations
 
-from .errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 import functools
 import logging
