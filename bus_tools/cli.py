@@ -66,7 +66,7 @@ def _add_secoc_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _secoc(args):
-    from .secoc import SecocConfig
+    from bus_tools.can.secoc import SecocConfig
     cfg = SecocConfig.from_sources(key_file=args.secoc_key_file, enabled=not args.no_secoc)
     if cfg.enabled and cfg.is_development_key:
         log.warning("SecOC uses the built-in development key: anyone with this source can forge "
@@ -97,7 +97,7 @@ def _controller_kinds() -> tuple[str, ...]:
 
 
 def _bus_config(args) -> dict:
-    from .bus import resolve_bus_config
+    from bus_tools.can.bus import resolve_bus_config
     return resolve_bus_config(args.interface, args.channel, config_file=args.can_config,
                               context=args.can_context)
 
@@ -141,8 +141,8 @@ def cmd_scenarios(args) -> int:
 
 
 def cmd_busload(args) -> int:
-    from .busload import compute_load, format_report
-    from .codec import load_database
+    from bus_tools.can.busload import compute_load, format_report
+    from bus_tools.can.codec import load_database
     report = compute_load(load_database(args.dbc), bitrate=args.bitrate,
                           data_bitrate=args.data_bitrate)
     print(format_report(report))
@@ -178,13 +178,13 @@ def _recorder_for(args, part: str):
 def cmd_plant(args) -> int:
     from plant.node import PlantNode, PlantSettings
     from plant.scenario import ScenarioError, load_scenario
-    from .bus import open_bus
-    from .node_bus import NodeBus
+    from bus_tools.can.bus import open_bus
+    from bus_tools.can.node_bus import NodeBus
     try:
         scenario = load_scenario(args.scenario)
     except ScenarioError as exc:
         raise CliError(str(exc)) from exc
-    from .faults import FaultInjector, parse_faults
+    from bus_tools.can.faults import FaultInjector, parse_faults
     faults = parse_faults(args.faults)
     config = _bus_config(args)
     settings = PlantSettings(
@@ -239,9 +239,9 @@ def cmd_ecu(args) -> int:
     from ecu.controller import ControllerSettings
     from ecu.node import EcuNode, EcuSettings
     from ecu.planner import MotionPlanner, SolverSettings
-    from .bus import open_bus
-    from .node_bus import NodeBus
-    from .faults import FaultInjector, parse_faults
+    from bus_tools.can.bus import open_bus
+    from bus_tools.can.node_bus import NodeBus
+    from bus_tools.can.faults import FaultInjector, parse_faults
     faults = parse_faults(args.faults)
     config = _bus_config(args)
     frame_log = _frame_log(args, config)  # a bad --log is named before the planner is built
@@ -301,7 +301,7 @@ def _log_channel(config: dict) -> str:
 def _log_paths(args) -> list[Path]:
     """Every ``--log``, each checked (suffix, writer installed), no repeats (``--candump``
     included)."""
-    from .framelog import check_log_path
+    from bus_tools.can.framelog import check_log_path
     paths = [check_log_path(path) for path in getattr(args, "log", None) or ()]
     seen: set[Path] = set()
     for path in [*paths, *([Path(args.candump)] if getattr(args, "candump", None) else [])]:
@@ -317,7 +317,7 @@ def _frame_log(args, config: dict):
     paths = _log_paths(args)
     if not paths:
         return None
-    from .framelog import FrameLog
+    from bus_tools.can.framelog import FrameLog
     return FrameLog(paths, channel=_log_channel(config))
 
 
@@ -354,8 +354,8 @@ def _not_a_socket(fd: int) -> bool:
 def cmd_record(args) -> int:
     """The bus recorder: every frame on the bus, to each log (python-can's writers by suffix:
     candump -L for ``--candump``)."""
-    from .bus import open_bus
-    from .framelog import FrameLog
+    from bus_tools.can.bus import open_bus
+    from bus_tools.can.framelog import FrameLog
     paths = _log_paths(args)
     if not paths and not args.candump:
         raise CliError("nothing to record to: expected --candump PATH or --log PATH")
@@ -452,12 +452,12 @@ REPLAY_MISMATCH_EXIT = 3
 
 def cmd_replay(args) -> int:
     from plant.scenario import load_scenario
-    from .codec import load_database
+    from bus_tools.can.codec import load_database
     from .replay import replay
     scenario = load_scenario(args.scenario)
     secoc = False  # the run's key is usually gone: check the MACs only with a key given
     if args.secoc_key_file or os.environ.get("MOOSE_HIL_SECOC_KEY"):
-        from .secoc import SecocConfig
+        from bus_tools.can.secoc import SecocConfig
         secoc = SecocConfig.from_sources(key_file=args.secoc_key_file)
     report = replay(args.log, scenario, mode=args.mode, secoc=secoc)
     if not report.commands and not report.recorded_states:
@@ -726,7 +726,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
             print(f"  - {reason}", file=sys.stderr)
         print("  give the nodes the CPU (a quieter host, --rt-priority N as root), or use "
               "--mode lockstep, where timing is simulated", file=sys.stderr)
-    from .faults import parse_faults
+    from bus_tools.can.faults import parse_faults
     stopped = parse_faults(args.faults).stop_node
     if interrupted:
         raise KeyboardInterrupt

@@ -44,8 +44,8 @@ from plant.node import INTEGRATION_MARGIN_NS, PlantSettings, apply_command, stat
 from plant.scenario import Scenario
 from plant.world import World
 
-from .codec import CodecError, Packer, Parser, load_database
-from .framelog import read_log
+from bus_tools.can.codec import CodecError, Packer, Parser, load_database
+from bus_tools.can.framelog import read_log
 
 log = logging.getLogger(__name__)
 

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_tools.bus import open_bus
+from bus_tools.can.bus import open_bus
 from bus_tools.errors import NodeError
-from bus_tools.node_bus import NodeBus
+from bus_tools.can.node_bus import NodeBus
 
 from .constraints import ObstacleKnowledge, RoadKnowledge
 from .controller import Controller, ControllerSettings

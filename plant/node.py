@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus_tools.bus import describe, open_bus
+from bus_tools.can.bus import describe, open_bus
 from bus_tools.errors import NodeError
-from bus_tools.node_bus import NodeBus
+from bus_tools.can.node_bus import NodeBus
 
 from .scenario import Scenario
 from .world import World

@@ -1,4 +1,4 @@
-"""Tests of bus_tools.busload against hand calculations and an independent bit stuffer."""
+"""Tests of bus_tools.can.busload against hand calculations and an independent bit stuffer."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import random
 
 import pytest
 
-from bus_tools.busload import (
+from bus_tools.can.busload import (
     BusLoadError,
     FrameBits,
     can_fd_dlc_code,
@@ -14,7 +14,7 @@ from bus_tools.busload import (
     format_report,
     frame_bits,
 )
-from bus_tools.codec import CodecError, load_database
+from bus_tools.can.codec import CodecError, load_database
 
 DB = load_database()
 

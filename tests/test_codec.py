@@ -1,4 +1,4 @@
-"""Tests of the bus contract (dbc/moose_hil.dbc) and of bus_tools.codec."""
+"""Tests of the bus contract (dbc/moose_hil.dbc) and of bus_tools.can.codec."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus_tools.codec import (
+from bus_tools.can.codec import (
     DBC_PATH_ENV_VAR,
     DEFAULT_DBC_PATH,
     E2E_COUNTER_SIGNAL,
@@ -323,7 +323,7 @@ def test_fast_path_bytes_and_values_equal_cantools(name, data):
 
 
 def test_the_plain_messages_take_the_fast_path():
-    from bus_tools import codec
+    from bus_tools.can import codec
     specs = codec._frame_specs(DB)
     plain = sorted(name for name, spec in specs.items() if spec.fast is not None)
     assert {"ECU_COMMAND", "PLANT_STATE"} <= set(plain)
@@ -632,5 +632,5 @@ def test_random_payloads_are_essentially_never_accepted():
 @given(st.binary(min_size=4, max_size=64), st.integers(min_value=0, max_value=0xFFFF))
 def test_fast_profile5_crc_equals_cantools(payload, data_id):
     from cantools.autosar.end_to_end import compute_profile5_crc
-    from bus_tools.codec import profile5_crc
+    from bus_tools.can.codec import profile5_crc
     assert profile5_crc(payload, data_id) == compute_profile5_crc(payload, data_id)

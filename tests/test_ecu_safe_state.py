@@ -7,9 +7,9 @@ import time
 
 import can
 
-from bus_tools.bus import open_bus, resolve_bus_config
-from bus_tools.codec import Parser, load_database
-from bus_tools.node_bus import NodeBus
+from bus_tools.can.bus import open_bus, resolve_bus_config
+from bus_tools.can.codec import Parser, load_database
+from bus_tools.can.node_bus import NodeBus
 from ecu.node import EcuNode, EcuSettings
 from plant.node import PlantNode, PlantSettings
 from plant.scenario import BUILTIN_SCENARIOS
@@ -66,7 +66,7 @@ def test_stale_state_stream_stops_the_commands_and_reports_safe_state():
 def test_the_ecu_says_booting_until_its_controller_exists_then_ready():
     """The plant starts its clock on ``ready``: an ECU that built its controller only then would
     answer the first ticks late. It says ``booting`` until a PLANT_STATUS has told the mode."""
-    from bus_tools.node_bus import NodeBus as _NodeBus
+    from bus_tools.can.node_bus import NodeBus as _NodeBus
     config = resolve_bus_config("virtual", "booting")
     ecu = EcuNode(NodeBus(open_bus(config), "ECU"),
                   EcuSettings(announce_period_ms=10.0, wait_for_plant_s=10.0))

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from bus_tools.host import netns
-from bus_tools.framelog import read_log
+from bus_tools.can.framelog import read_log
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "brake_ecu.py"

@@ -11,7 +11,7 @@ from pathlib import Path
 import can
 import pytest
 
-from bus_tools.faults import FaultInjector, FaultSpecError, parse_faults
+from bus_tools.can.faults import FaultInjector, FaultSpecError, parse_faults
 from bus_tools.host.netns import can_unshare, private_netns_command
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))

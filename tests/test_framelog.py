@@ -12,8 +12,8 @@ import can
 import pytest
 
 from bus_tools.host import netns
-from bus_tools.codec import Packer, Parser, load_database
-from bus_tools.framelog import FrameLog, LogFormatError, check_log_path, mf4_available, read_log
+from bus_tools.can.codec import Packer, Parser, load_database
+from bus_tools.can.framelog import FrameLog, LogFormatError, check_log_path, mf4_available, read_log
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 WRITABLE = [".blf", ".asc", ".log", ".csv", ".trc"] + ([".mf4"] if mf4_available() else [])

@@ -18,7 +18,7 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus_tools.codec import Packer, Parser, load_database, profile5_crc
+from bus_tools.can.codec import Packer, Parser, load_database, profile5_crc
 
 DB = load_database()
 MESSAGES = sorted(DB.messages, key=lambda m: m.frame_id)

@@ -159,7 +159,7 @@ def test_only_lo_is_private_and_anything_else_is_refused_by_name(monkeypatch):
     assert not netns.in_private_netns()
     with pytest.raises(netns.NetnsError, match="eth0, wlan1"):
         netns.require_private_netns()
-    from bus_tools.bus import BusUnavailableError, open_bus
+    from bus_tools.can.bus import BusUnavailableError, open_bus
     monkeypatch.delenv("MOOSE_HIL_ALLOW_HOST_MULTICAST", raising=False)
     with pytest.raises(BusUnavailableError, match=r"other than lo here \(eth0, wlan1\)"):
         open_bus(netns.udp_multicast_bus_kwargs())
@@ -169,7 +169,7 @@ USER_NETNS_PROBE = """
 import json, sys
 sys.path.insert(0, sys.argv[1])
 from bus_tools.host import netns
-from bus_tools.bus import open_bus
+from bus_tools.can.bus import open_bus
 bus = open_bus(netns.udp_multicast_bus_kwargs())
 bus.shutdown()
 print(json.dumps([netns.interfaces(), netns.in_private_netns()]))

@@ -35,7 +35,7 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MOOSE_HIL_DBC")}
     env["RERUN_ANALYTICS"] = "0"
     moose = str(venv / "bin" / "moose-hil")
-    where = _run([str(python), "-c", "import bus_tools.codec as c; print(c.DEFAULT_DBC_PATH)"],
+    where = _run([str(python), "-c", "import bus_tools.can.codec as c; print(c.DEFAULT_DBC_PATH)"],
                  cwd=elsewhere, env=env, timeout=120).stdout.strip()
     assert where.startswith(str(venv)) and where.endswith("bus_tools/dbc/moose_hil.dbc")
     load = _run([moose, "busload"], cwd=elsewhere, env=env, timeout=120)

@@ -14,8 +14,8 @@ import cantools
 import pytest
 
 from bus_tools.host import netns
-from bus_tools.codec import DEFAULT_DBC_PATH, profile5_crc
-from bus_tools.framelog import mf4_available, read_log
+from bus_tools.can.codec import DEFAULT_DBC_PATH, profile5_crc
+from bus_tools.can.framelog import mf4_available, read_log
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 FORMATS = [".blf", ".asc", ".trc", ".csv"] + ([".mf4"] if mf4_available() else [])

@@ -7,10 +7,10 @@ import threading
 import can
 import pytest
 
-from bus_tools.bus import open_bus, resolve_bus_config
-from bus_tools.codec import Packer, load_database
-from bus_tools.node_bus import NodeBus
-from bus_tools.secoc import SecocConfig
+from bus_tools.can.bus import open_bus, resolve_bus_config
+from bus_tools.can.codec import Packer, load_database
+from bus_tools.can.node_bus import NodeBus
+from bus_tools.can.secoc import SecocConfig
 from ecu.node import EcuNode
 from plant.node import PlantNode, PlantSettings
 from plant.scenario import BUILTIN_SCENARIOS

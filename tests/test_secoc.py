@@ -1,4 +1,4 @@
-"""Tests of SecOC-style authentication of ECU_COMMAND (bus_tools.secoc + bus_tools.codec)."""
+"""Tests of SecOC-style authentication of ECU_COMMAND (bus_tools.can.secoc + codec)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus_tools.codec import DatabaseError, Packer, Parser, load_database, profile5_crc
+from bus_tools.can.codec import DatabaseError, Packer, Parser, load_database, profile5_crc
 from bus_tools.errors import MooseHilError
-from bus_tools.secoc import (
+from bus_tools.can.secoc import (
     DEVELOPMENT_KEY,
     SECOC_KEY_ENV_VAR,
     SecocConfig,
@@ -359,7 +359,7 @@ def test_freshness_reconstruction():
 
 
 def test_a_dbc_with_a_bad_secoc_layout_is_refused(tmp_path):
-    from bus_tools.codec import DEFAULT_DBC_PATH
+    from bus_tools.can.codec import DEFAULT_DBC_PATH
     text = DEFAULT_DBC_PATH.read_text()
     wrong_size = tmp_path / "size.dbc"
     wrong_size.write_text(text.replace('BA_ "SecOCReservedBytes" BO_ 256 12;',

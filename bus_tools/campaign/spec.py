@@ -318,7 +318,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
             errors.append(f"{source}: run.faults: only with mode = \"bus\" (in-process runs "
                           "have no frames to disturb)")
         else:
-            from ..faults import parse_faults
+            from bus_tools.can.faults import parse_faults
             try:
                 parse_faults(faults)
             except (ValueError, MooseHilError) as exc:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import can
 
-from .errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 log = logging.getLogger(__name__)
 

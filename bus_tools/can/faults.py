@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from .errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 _PROBABILITIES = ("drop", "corrupt", "duplicate")
 _DURATIONS = ("delay_ms", "jitter_ms")

@@ -15,7 +15,7 @@ import os
 
 import can
 
-from .errors import BusConfigError, BusUnavailableError
+from bus_tools.errors import BusConfigError, BusUnavailableError
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ import time
 import can
 
 from .codec import Decoded, Packer, Parser, load_database
-from .errors import BusUnavailableError
+from bus_tools.errors import BusUnavailableError
 
 log = logging.getLogger(__name__)
 
@@ -26,15 +26,15 @@ class NodeBus:
         self.bus = bus
         self.node = node
         self.db = db or load_database()
-        # secoc: a bus_tools.secoc.SecocConfig (None: the development key, False: off)
+        # secoc: a bus_tools.can.secoc.SecocConfig (None: the development key, False: off)
         self.packer = Packer(self.db, node, secoc=secoc)
         self.parser = Parser(self.db, node, max_delta_counter=max_delta_counter, secoc=secoc)
         self.secoc = self.packer.secoc
         self.frames_sent = 0
         self.send_errors = 0
         self.last_rx_timestamp = 0.0
-        self.faults = faults  # a bus_tools.faults.FaultInjector for this node's frames, or None
-        # a bus_tools.framelog.FrameLog: every frame this node puts on the bus and every frame
+        self.faults = faults  # a bus_tools.can.faults.FaultInjector for this node's frames, or None
+        # a bus_tools.can.framelog.FrameLog: every frame this node puts on the bus and every frame
         # it receives from others (udp_multicast hands a node its own frames back: not twice)
         self.frame_log = frame_log or None
         self._echoes_own = type(bus).__name__ == "UdpMulticastBus"

@@ -1,6 +1,6 @@
 """Authentication of command frames in the manner of AUTOSAR SecOC (key, freshness, MAC).
 
-Pure code: no bus I/O and no clock. ``bus_tools.codec`` applies it to every DBC message
+Pure code: no bus I/O and no clock. ``bus_tools.can.codec`` applies it to every DBC message
 whose attribute ``SecOCReservedBytes`` is non-zero (today: ECU_COMMAND, 12 bytes).
 
 Frame layout (ECU_COMMAND, 32 bytes; n = SecOCReservedBytes = 12, a = 32 - n = 20)::

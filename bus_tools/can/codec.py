@@ -16,7 +16,7 @@ the signals ``e2e_crc`` (bits 0-15, little-endian, bytes 0-1) and ``e2e_counter`
 The ``Packer`` fills counter and CRC itself; the caller never supplies them. The
 ``Parser`` checks them and returns the application signals only.
 
-SecOC (``bus_tools.secoc``, which documents the layout and the keys): a message with a non-zero
+SecOC (``bus_tools.can.secoc``, which documents the layout and the keys): a message with a non-zero
 DBC attribute ``SecOCReservedBytes`` (ECU_COMMAND) ends in a 12-byte trailer outside the DBC
 signals, a 32-bit truncated freshness value then a 64-bit truncated HMAC-SHA256 over data id,
 bytes 2.. of the frame up to the trailer and the full 64-bit freshness value. The ``Packer``
@@ -54,7 +54,7 @@ from cantools.database.can.signal import Signal as DbcSignal
 from cantools.database.utils import create_encode_decode_formats
 
 from bus_tools.errors import MooseHilError
-from bus_tools.secoc import (
+from bus_tools.can.secoc import (
     FRESHNESS_MAX,
     FRESHNESS_TX_BYTES,
     FRESHNESS_TX_MODULO,
@@ -78,7 +78,7 @@ def _packaged_dbc_path() -> Path:
             return Path(str(resource))
     except ModuleNotFoundError:
         pass
-    return Path(__file__).resolve().parents[1] / "dbc" / "moose_hil.dbc"
+    return Path(__file__).resolve().parents[2] / "dbc" / "moose_hil.dbc"
 
 
 DEFAULT_DBC_PATH = _packaged_dbc_path()

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from cantools.database.can import Database
 
-from bus_tools.codec import CodecError
+from bus_tools.can.codec import CodecError
 
 logger = logging.getLogger(__name__)
 
