@@ -170,7 +170,7 @@ def _recorder_for(args, part: str):
     if not (getattr(args, "rrd", None) or getattr(args, "spawn", False) or
             getattr(args, "connect", None)):
         return None
-    from .node_recording import NodeRecorder
+    from bus_tools.record.node_recording import NodeRecorder
     return NodeRecorder(part=part, recording_id=args.recording_id or str(uuid.uuid4()),
                         rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect)
 
@@ -275,7 +275,7 @@ def cmd_ecu(args) -> int:
         if args.trace:
             _save_npz(args.trace, result.columns())
         if args.plans:
-            from .plans_io import save_plans
+            from bus_tools.record.plans_io import save_plans
             save_plans(args.plans, result)
         if args.report:
             _write_json(args.report, {"end_reason": result.end_reason,
@@ -605,7 +605,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
             rec_args_plant = [*common, "--rrd", str(rrd_parts[0])]
             rec_args_ecu = [*common, "--rrd", str(rrd_parts[1])]
         elif args.spawn:
-            from .recording import spawn_viewer
+            from bus_tools.record.recording import spawn_viewer
             url = spawn_viewer()
             rec_args_plant = rec_args_ecu = [*common, "--connect", url]
         else:
@@ -691,18 +691,18 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
                                 json.loads(ecu_report.read_text()).get("timing")
                                 if ecu_report.exists() else None)
     if plans_file.exists():
-        from .plans_io import load_plans
+        from bus_tools.record.plans_io import load_plans
         plans = load_plans(plans_file)
     else:
         plans = None
     if rrd_parts:
-        from .recording import merge_rrd_parts
+        from bus_tools.record.recording import merge_rrd_parts
         existing = [p for p in rrd_parts if p.exists()]
         if existing:
             merge_rrd_parts(existing, Path(args.rrd))
             summary["recording"] = str(args.rrd)
     if args.figures:
-        from .figures_io import write_run_figures
+        from bus_tools.record.figures_io import write_run_figures
         paths = write_run_figures(Path(args.figures), plant_trace, ecu_trace, plans,
                                   args.scenario)
         summary["figures"] = [str(p) for p in paths]

@@ -1,4 +1,4 @@
-"""The paper's figures of a run as PNG (bus_tools.figures)."""
+"""The paper's figures of a run as PNG (bus_tools.record.figures)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from bus_tools.closed_loop import run_closed_loop
-from bus_tools.figures import FIGURE_NAMES, write_figures
+from bus_tools.record.figures import FIGURE_NAMES, write_figures
 from plant.scenario import BUILTIN_SCENARIOS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

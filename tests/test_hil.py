@@ -144,7 +144,7 @@ def test_ctrl_c_stops_both_nodes_and_still_writes_a_marked_summary(tmp_path):
 
 @needs_netns
 def test_the_main_job_writes_one_recording_of_both_nodes_and_the_figures(tmp_path):
-    from bus_tools.recording import verify_rrd
+    from bus_tools.record.recording import verify_rrd
     rrd, figures = tmp_path / "run.rrd", tmp_path / "fig"
     summary = run_cross_process(tmp_path, "moving", "lockstep", "--rrd", str(rrd),
                                 "--figures", str(figures))

@@ -1,4 +1,4 @@
-"""The Rerun recording of a run, read back with rerun's own reader (bus_tools.recording)."""
+"""The Rerun recording of a run, read back with rerun's own reader (bus_tools.record.recording)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus_tools import recording as R
+from bus_tools.record import recording as R
 from bus_tools.closed_loop import run_closed_loop
 from plant.scenario import BUILTIN_SCENARIOS
 
@@ -162,7 +162,7 @@ def test_two_parts_merge_into_one_recording(run, tmp_path):
 _KILLED_NODE = textwrap.dedent("""
     import os, signal, sys
     import numpy as np
-    from bus_tools import recording as R
+    from bus_tools.record import recording as R
     rec = R.open_recording(sys.argv[1], rrd_path=sys.argv[2], part="plant")
     t = np.arange(500) * 1e-3
     R.log_columns(rec, {"tick": np.arange(500), "time_s": t, "s": 25.0 * t,

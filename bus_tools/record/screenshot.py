@@ -14,7 +14,7 @@ rerun config, ``RERUN_ANALYTICS=0``); when root, the viewer and its client run i
 network namespace (``netns.private_netns_command``: ``lo`` only), so it could not reach any
 network even if it tried.
 
-Also a command: ``python -m bus_tools.screenshot RUN.rrd OUT.png [--time-s 1.0] ...``.
+Also a command: ``python -m bus_tools.record.screenshot RUN.rrd OUT.png [--time-s 1.0] ...``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Sequence
 
-from .errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,7 @@ def _in_private_netns(rrd: Path, out: Path, *, time_s, width, height, view, solo
                       visual_bounds, time_panel, timeline, max_size, timeout_s) -> Path:
     """Run this module's command inside a private network namespace (viewer and client)."""
     from bus_tools.host.netns import private_netns_command
-    argv = [sys.executable, "-m", "bus_tools.screenshot", str(rrd), str(out),
+    argv = [sys.executable, "-m", "bus_tools.record.screenshot", str(rrd), str(out),
             "--width", str(width), "--height", str(height), "--timeline", timeline,
             "--timeout-s", str(timeout_s), "--time-panel", time_panel, "--no-isolate"]
     if time_s is not None:
@@ -190,7 +190,7 @@ def _in_private_netns(rrd: Path, out: Path, *, time_s, width, height, view, solo
     if max_size is not None:
         argv += ["--max-size", str(max_size)]
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
-    src = str(Path(__file__).resolve().parent.parent)
+    src = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
     proc = subprocess.run(private_netns_command(argv), env=env, capture_output=True, text=True,
                           timeout=timeout_s * 3 + 60)
@@ -383,7 +383,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bus_tools.screenshot",
+    parser = argparse.ArgumentParser(prog="python -m bus_tools.record.screenshot",
                                      description="screenshot a saved .rrd in a headless viewer")
     parser.add_argument("rrd")
     parser.add_argument("out_png")
