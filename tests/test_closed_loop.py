@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from plant.scenario import BUILTIN_SCENARIOS, Scenario
 
 PAPER_KMH = {"right": 61.0, "left": 70.0, "moving": 63.0}

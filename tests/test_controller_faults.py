@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from ecu.controller import Controller, ControllerSettings
 from ecu.planner import MotionPlanner
 from plant.scenario import BUILTIN_SCENARIOS

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from bus_tools.record.figures import FIGURE_NAMES, write_figures
 from plant.scenario import BUILTIN_SCENARIOS
 

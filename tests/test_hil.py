@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from bus_tools.can.bus import resolve_bus_config
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from bus_tools.host.netns import can_unshare, private_netns_command
 from ecu.node import EcuSettings, run_ecu
 from plant.node import PlantSettings, run_plant

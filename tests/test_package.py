@@ -67,7 +67,7 @@ def test_the_launcher_leaves_no_temporary_directory(tmp_path):
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     env = dict(os.environ, TMPDIR=str(tmp), RERUN_ANALYTICS="0")
-    _run([sys.executable, "-m", "bus_tools.cli", "run", "--scenario", "straight", "--until-s",
+    _run([sys.executable, "-m", "bus_tools.app.cli", "run", "--scenario", "straight", "--until-s",
           "3", "--summary", str(tmp_path / "s.json")], env=env, timeout=600)
     assert (tmp_path / "s.json").exists()
     assert not [p.name for p in tmp.iterdir() if p.name.startswith("moose-hil-run-")]

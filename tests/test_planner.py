@@ -118,7 +118,7 @@ def test_fatrop_rescue_solves_again_with_a_larger_barrier_when_the_first_attempt
 
 def test_every_plan_of_the_four_scenarios_converges_with_fatrop():
     """The right turn stalls fatrop's default barrier once (s = 28 m): the rescue converges."""
-    from bus_tools.closed_loop import run_closed_loop
+    from bus_tools.app.closed_loop import run_closed_loop
     from ecu.controller import Controller, ControllerSettings
     from ecu.planner import SolverSettings
     from plant.scenario import BUILTIN_SCENARIOS

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from bus_tools.record import recording as R
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from plant.scenario import BUILTIN_SCENARIOS
 
 PLANT_COLUMNS = ("tick", "time_s", "s", "e", "dpsi", "vx", "vy", "r", "delta",

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from ecu.variants import controller_settings
 from plant.scenario import BUILTIN_SCENARIOS, scenario_from_dict
 

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from bus_tools.closed_loop import run_closed_loop
+from bus_tools.app.closed_loop import run_closed_loop
 from ecu.controller import Controller, ControllerSettings
 from ecu.planner import MotionPlanner, Plan, PlannerParams, SolverSettings
 from ecu.safety import (FallbackParams, PlanMonitorParams, fallback_reference, fallback_target,

@@ -18,10 +18,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from bus_tools.campaign.engine import _Bisection
-from bus_tools.campaign.results import OUTCOME_FIELDS, SCHEMA
-from bus_tools.campaign.spec import (AXES, PAPER_MU_HAT_RATIO, LUMPED_FRICTION, SweepSpecError,
-                                     grid_cases, parse_spec)
+from bus_tools.app.campaign.engine import _Bisection
+from bus_tools.app.campaign.results import OUTCOME_FIELDS, SCHEMA
+from bus_tools.app.campaign.spec import (AXES, PAPER_MU_HAT_RATIO, LUMPED_FRICTION, SweepSpecError,
+                                         grid_cases, parse_spec)
 from plant.scenario import BUILTIN_SCENARIOS, ScenarioError, load_scenario, scenario_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,7 +30,7 @@ DASK = str(Path(sys.executable).with_name("dask"))
 
 
 def _cli(*args, timeout=600, check=True, **kwargs):
-    proc = subprocess.run([PYTHON, "-m", "bus_tools.cli", *args], capture_output=True,
+    proc = subprocess.run([PYTHON, "-m", "bus_tools.app.cli", *args], capture_output=True,
                           text=True, timeout=timeout, **kwargs)
     if check and proc.returncode != 0:
         raise AssertionError(f"exit {proc.returncode}: {proc.stderr[-3000:]}")
@@ -155,7 +155,7 @@ def test_the_bisection_finds_the_highest_safe_value_to_resolution():
 # -- the baseline and the plant's friction ----------------------------------------------------
 @pytest.mark.slow
 def test_aeb_brakes_straight_and_never_steers():
-    from bus_tools.closed_loop import run_closed_loop
+    from bus_tools.app.closed_loop import run_closed_loop
     from ecu.variants import controller_settings
     slow = run_closed_loop(replace(BUILTIN_SCENARIOS["straight"], initial_speed_kmh=60.0),
                            controller_settings("aeb"))
@@ -322,7 +322,7 @@ def aeb_reference(tmp_path_factory):
 def test_resume_after_a_kill_gives_the_uninterrupted_results(aeb_reference):
     root, spec = aeb_reference
     out = root / "killed"
-    proc = subprocess.Popen([PYTHON, "-m", "bus_tools.cli", "sweep", str(spec), "--out",
+    proc = subprocess.Popen([PYTHON, "-m", "bus_tools.app.cli", "sweep", str(spec), "--out",
                              str(out), "--workers", "1", "--batch-size", "1", "-q"],
                             start_new_session=True, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -388,7 +388,7 @@ def test_a_dask_cluster_gives_the_same_results_even_when_a_worker_dies(aeb_refer
     root, spec = aeb_reference
     address, procs = dask_cluster
     out = root / "cluster"
-    sweep = subprocess.Popen([PYTHON, "-m", "bus_tools.cli", "sweep", str(spec), "--out",
+    sweep = subprocess.Popen([PYTHON, "-m", "bus_tools.app.cli", "sweep", str(spec), "--out",
                               str(out), "--scheduler", address, "--batch-size", "1", "-q"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 240
@@ -437,7 +437,7 @@ controller = ["aeb"]
             pq.read_table(tmp_path / "o" / "results.parquet").to_pylist()}
     assert rows[critical]["safe"] and not rows[critical + 5.0]["safe"]
     assert all(r["safe"] == (v <= critical) for v, r in rows.items())
-    from bus_tools.campaign.runner import braking_limit_kmh
+    from bus_tools.app.campaign.runner import braking_limit_kmh
     assert 50.0 <= critical <= braking_limit_kmh(20.0, 1.0)  # the brakes are 85 % of it
     assert boundary["probes"] == len(rows) <= 2 + 4
     assert (tmp_path / "o" / "envelope.png").exists()
@@ -493,5 +493,5 @@ def test_the_documented_spec_and_scenario_files_are_valid():
         (REPO / "README.md").read_text(), "## Scenario files")), source="README")
     assert scenario.friction == 1.0 and scenario.obstacle.speed_mps == 1.0
     for path in (REPO / "examples" / "sweeps").glob("*.toml"):
-        from bus_tools.campaign.spec import load_spec
+        from bus_tools.app.campaign.spec import load_spec
         assert load_spec(path).controllers == ("paper", "robust", "aeb"), path

@@ -163,7 +163,7 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
         if timing["valid"]:
             assert timing["reasons"] == []
             assert "cannot be trusted" not in output and "timing valid" in output
-            # a valid real-time run's log replays closely (bus_tools.replay)
+            # a valid real-time run's log replays closely (bus_tools.app.replay)
             report = tmp_path / "replay.json"
             replayed = subprocess.run([MOOSE, "replay", str(log), "--scenario", "moving",
                                        "--json", str(report)], capture_output=True, text=True,

@@ -64,7 +64,7 @@ def _plant_model():
 
 def dask_setup(worker=None) -> None:
     """Dask's preload hook (``LocalCluster(preload=[this module])``, ``dask worker --preload
-    bus_tools.campaign.runner``): a new worker imports the models and builds the plant model and
+    bus_tools.app.campaign.runner``): a new worker imports the models and builds the plant model and
     the paper's planner before it takes its first run, so that runs measure runs."""
     from ecu.controller import ControllerSettings
     _plant_model().prepare()
@@ -133,7 +133,7 @@ def run_case(case: Case) -> dict:
 
 def _run_in_process(case: Case) -> dict:
     from ecu.controller import Controller
-    from ..closed_loop import run_closed_loop
+    from bus_tools.app.closed_loop import run_closed_loop
     settings = _settings(case)
     controller = Controller(settings, planner=_planner(settings))
     result = run_closed_loop(scenario_of(case), settings, controller=controller,
@@ -153,7 +153,7 @@ def _run_on_bus(case: Case) -> dict:
         scenario_file = Path(tmp) / "scenario.toml"
         scenario_file.write_text(case.scenario_toml)
         summary_file = Path(tmp) / "summary.json"
-        argv = [sys.executable, "-m", "bus_tools.cli", "run", "--scenario", str(scenario_file),
+        argv = [sys.executable, "-m", "bus_tools.app.cli", "run", "--scenario", str(scenario_file),
                 "--mode", "lockstep", "--interface", "udp_multicast", *case.run_options(),
                 "--summary", str(summary_file)]
         env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")

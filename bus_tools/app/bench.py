@@ -45,7 +45,7 @@ def machine_description() -> str:
 
 def collect_problems() -> list[dict]:
     """Every plan problem of the four scenarios, in order, from closed-loop runs."""
-    from bus_tools.closed_loop import run_closed_loop
+    from bus_tools.app.closed_loop import run_closed_loop
     from ecu.controller import Controller
     from plant.scenario import BUILTIN_SCENARIOS
 
@@ -161,7 +161,7 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
     from plant.model import PlantModel
     from plant.scenario import BUILTIN_SCENARIOS
     from plant.world import World
-    from bus_tools.closed_loop import run_closed_loop
+    from bus_tools.app.closed_loop import run_closed_loop
 
     result = run_closed_loop(BUILTIN_SCENARIOS["moving"])
     cols = result.trace.columns()
@@ -214,7 +214,7 @@ def _two_process_run(scenario: str, mode: str, backend: str) -> dict:
     from bus_tools.host.vcan import socketcan_available, vcan_ready
     with tempfile.TemporaryDirectory() as tmp:
         summary = Path(tmp) / "summary.json"
-        moose = [sys.executable, "-m", "bus_tools.cli", "run", "--scenario", scenario, "--mode",
+        moose = [sys.executable, "-m", "bus_tools.app.cli", "run", "--scenario", scenario, "--mode",
                  mode, "--summary", str(summary), "--planner-backend", backend]
         if socketcan_available() and vcan_ready("vcan0"):
             cmd = moose
@@ -275,9 +275,9 @@ def bench_sweep(repetitions: int, quick: bool) -> dict:
     in-process closed loop's real-time factor (simulated over wall time)."""
     import os
     import tempfile
-    from .campaign.engine import run_sweep
-    from .campaign.runner import run_case
-    from .campaign.spec import grid_cases, parse_spec
+    from bus_tools.app.campaign.engine import run_sweep
+    from bus_tools.app.campaign.runner import run_case
+    from bus_tools.app.campaign.spec import grid_cases, parse_spec
     from .campaign import runner
     axes = ({"initial_speed_kmh": [90.0], "obstacle.from_s_m": [18.0, 22.0]} if quick else
             {"initial_speed_kmh": [85.0, 90.0, 95.0], "obstacle.from_s_m": [19.0, 20.0, 21.0],

@@ -150,7 +150,7 @@ def cmd_busload(args) -> int:
 
 
 def cmd_vcan(args) -> int:
-    from .host import vcan
+    from bus_tools.host import vcan
     if args.action == "status":
         print(vcan.vcan_status(args.channel))
         return 0
@@ -387,8 +387,8 @@ def cmd_record(args) -> int:
 
 def cmd_sweep(args) -> int:
     """The campaign (docs/campaign.md): the spec's runs on Dask, the results in --out."""
-    from .campaign.engine import SweepError, run_sweep
-    from .campaign.spec import SweepSpecError, load_spec
+    from bus_tools.app.campaign.engine import SweepError, run_sweep
+    from bus_tools.app.campaign.spec import SweepSpecError, load_spec
     try:
         spec = load_spec(args.spec)
     except SweepSpecError as exc:
@@ -508,7 +508,7 @@ def cmd_bench(args) -> int:
 
 # -- the launcher ------------------------------------------------------------------------------
 def _self_command() -> list[str]:
-    return [sys.executable, "-m", "bus_tools.cli"]
+    return [sys.executable, "-m", "bus_tools.app.cli"]
 
 
 def cmd_run(args) -> int:
@@ -922,7 +922,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     from plant.scenario import ScenarioError
-    from .errors import MooseHilError
+    from bus_tools.errors import MooseHilError
     try:
         return args.func(args)
     except (CliError, MooseHilError, ScenarioError) as exc:

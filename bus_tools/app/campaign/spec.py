@@ -37,7 +37,7 @@ from ecu.variants import CONTROLLER_KINDS
 from plant.scenario import (BUILTIN_SCENARIOS, Scenario, ScenarioError,
                             load_scenario, scenario_from_dict, scenario_to_toml)
 
-from ..errors import MooseHilError
+from bus_tools.errors import MooseHilError
 
 LUMPED_FRICTION = PlannerParams().mu_hat / 0.9
 """The lumped longitudinal friction of Table 2's tyres, about 1.19: the paper sets mu_hat

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from ..errors import MooseHilError
+from bus_tools.errors import MooseHilError
 from .results import ResultStore, write_failures, write_summary
 from .runner import outcome, run_case
 from .spec import Case, SweepSpec, grid_cases, make_case
@@ -143,7 +143,7 @@ def _client(scheduler: str | None, workers: int | None):
                            silence_logs=logging.ERROR,
                            # each worker imports the models and builds the plant model and the
                            # paper's planner at its start (runner.dask_setup)
-                           preload=["bus_tools.campaign.runner"],
+                           preload=["bus_tools.app.campaign.runner"],
                            # numerical libraries single-threaded: one run per core
                            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                                 "MKL_NUM_THREADS": "1"})
