@@ -1,0 +1,162 @@
+"""What the ``moose-hil`` commands share: their common options (bus, recording, frame logs,
+SecOC, controller), the bus configuration and the files a node writes (JSON, npz).
+
+``CliError``: a problem the user can fix, printed as ``error: ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import uuid
+from pathlib import Path
+
+
+log = logging.getLogger("moose_hil")
+
+
+class CliError(Exception):
+    """A problem the user can fix: printed as ``error: ...``."""
+
+
+def add_bus_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("bus (python-can configuration: arguments, then CAN_* "
+                                      "environment, then config files)")
+    group.add_argument("--interface", "-i", help="python-can interface (default: socketcan)")
+    group.add_argument("--channel", "-c", help="channel (default: vcan0 for socketcan)")
+    group.add_argument("--can-config", metavar="PATH",
+                       help="a python-can config file (instead of ~/.canrc etc.)")
+    group.add_argument("--can-context", metavar="SECTION", help="section of the config file")
+
+
+def add_recording_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("recording")
+    out = group.add_mutually_exclusive_group()
+    out.add_argument("--rrd", metavar="PATH", help="save the Rerun recording to PATH")
+    out.add_argument("--spawn", action="store_true", help="open a Rerun viewer and stream to it")
+    out.add_argument("--connect", metavar="URL", help="stream to a running Rerun viewer")
+
+
+def add_log_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--log", metavar="PATH", action="append",
+                        help="log every frame to PATH, the format by its suffix (python-can's "
+                             "writers): .blf .asc .log (candump) .csv .trc .mf4 (with asammdf); "
+                             "repeatable")
+
+
+def add_secoc_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("command authentication (AUTOSAR SecOC style)")
+    group.add_argument("--secoc-key-file", metavar="PATH",
+                       help="key for the MAC of ECU_COMMAND (hex or >= 16 raw bytes); else "
+                            "$MOOSE_HIL_SECOC_KEY, else the development key")
+    group.add_argument("--no-secoc", action="store_true",
+                       help="switch the authentication of commands off (both nodes must agree)")
+
+
+def secoc_config(args):
+    from bus_tools.can.secoc import SecocConfig
+    cfg = SecocConfig.from_sources(key_file=args.secoc_key_file, enabled=not args.no_secoc)
+    if cfg.enabled and cfg.is_development_key:
+        log.warning("SecOC uses the built-in development key: anyone with this source can forge "
+                    "commands; give --secoc-key-file or MOOSE_HIL_SECOC_KEY for a real bench")
+    return cfg
+
+
+def add_controller_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--planner-backend", default="auto",
+                        choices=("auto", "ipopt", "ipopt-tuned", "fatrop"),
+                        help="NLP back end (ipopt: the paper's plain IPOPT; auto, the default: "
+                             "ipopt in lockstep, fatrop in real time, where plain IPOPT misses "
+                             "its 2 m budgets on small machines)")
+    parser.add_argument("--predictive-obstacle", action="store_true",
+                        help="plan with the obstacle edge where it will be (default: observed)")
+    parser.add_argument("--controller", default="paper", choices=controller_kinds(),
+                        help="paper: the paper's planner and follower (default); aeb: "
+                             "straight-line braking at the friction limit, never steering")
+    parser.add_argument("--mu-hat", type=float, metavar="MU",
+                        help="the ECU's friction estimate (default: the paper's 1.07); the "
+                             "planner plans with it and the follower scales its tyre friction "
+                             "by MU / 1.07")
+
+
+def controller_kinds() -> tuple[str, ...]:
+    from ecu.variants import CONTROLLER_KINDS
+    return CONTROLLER_KINDS
+
+
+def bus_config(args) -> dict:
+    from bus_tools.can.bus import resolve_bus_config
+    return resolve_bus_config(args.interface, args.channel, config_file=args.can_config,
+                              context=args.can_context)
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    """Write atomically: a half-written summary must never look complete."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    import numpy as np
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def save_npz(path: str | Path, columns: dict) -> None:
+    import numpy as np
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, **columns)
+    os.replace(tmp, path)
+
+
+def recorder_for(args, part: str):
+    """A node-side Rerun recorder, or None when no recording was asked for."""
+    if not (getattr(args, "rrd", None) or getattr(args, "spawn", False) or
+            getattr(args, "connect", None)):
+        return None
+    from bus_tools.record.node_recording import NodeRecorder
+    return NodeRecorder(part=part, recording_id=args.recording_id or str(uuid.uuid4()),
+                        rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect)
+
+
+def log_channel(config: dict) -> str:
+    """The channel name frames are logged under: the SocketCAN interface, else can0."""
+    return str(config.get("channel")) if config.get("interface") == "socketcan" else "can0"
+
+
+def log_paths(args) -> list[Path]:
+    """Every ``--log``, each checked (suffix, writer installed), no repeats (``--candump``
+    included)."""
+    from bus_tools.can.framelog import check_log_path
+    paths = [check_log_path(path) for path in getattr(args, "log", None) or ()]
+    seen: set[Path] = set()
+    for path in [*paths, *([Path(args.candump)] if getattr(args, "candump", None) else [])]:
+        if path.resolve() in seen:
+            raise CliError(f"log file {str(path)!r} given twice: expected each --log / "
+                           "--candump path once")
+        seen.add(path.resolve())
+    return paths
+
+
+def open_frame_log(args, config: dict):
+    """The node's own bus log (``--log``), or None."""
+    paths = log_paths(args)
+    if not paths:
+        return None
+    from bus_tools.can.framelog import FrameLog
+    return FrameLog(paths, channel=log_channel(config))
+
+
+def kmh_at_obstacle(s: dict) -> str:
+    v = s.get("v_at_obstacle_kmh")
+    return "- (never reached)" if v is None else f"{v:.1f} km/h"
