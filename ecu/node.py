@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_tools.bus import open_bus
+from bus_tools.can.bus import open_bus
 from bus_tools.core.tick import REFERENCE_PERIOD_TICKS, STATUS_PERIOD_TICKS, TICK_NS, TICK_S
 from bus_tools.core.trace import ECU_FIELDS, Trace, controller_values
 from bus_tools.errors import NodeError
-from bus_tools.node_bus import NodeBus
+from bus_tools.can.node_bus import NodeBus
 
 from .constraints import ObstacleKnowledge, RoadKnowledge
 from .controller import Controller, ControllerSettings
@@ -142,7 +142,7 @@ class EcuNode:
         self._states_seen = 0
         self._records_sent = 0
         self.scheduling = "normal"
-        # real time: what the ECU measures of its own timing (bus_tools.timing)
+        # real time: what the ECU measures of its own timing (bus_tools.host.timing)
         self._response_us: list[float] = []
         self._planner_watch = None
         self._plan_waits: list[tuple[float, float]] = []  # (cpu ms, waited ms) per plan
@@ -189,7 +189,7 @@ class EcuNode:
         self.planner_backend = solver.backend
         if not synchronous:
             self.nb.defer_log()  # a --log is written after the run, not inside a tick
-            from bus_tools.realtime import raise_priority
+            from bus_tools.host.realtime import raise_priority
             if self.settings.realtime_priority > 0:
                 self.scheduling = raise_priority(self.settings.realtime_priority)
             log.info("ECU loop scheduling: %s", self.scheduling)
@@ -205,7 +205,7 @@ class EcuNode:
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
         if not synchronous:
-            from bus_tools.timing import PlannerWatch, child_pids, thread_schedstat
+            from bus_tools.host.timing import PlannerWatch, child_pids, thread_schedstat
             self._loop_schedstat = thread_schedstat()
             planners = child_pids("multiprocessing") if worker == "process" else []
             if len(planners) == 1:
@@ -261,10 +261,10 @@ class EcuNode:
     def _send_new_plan_diagnostics(self) -> None:
         records = self.controller.records
         if self._planner_watch is not None and self._records_sent < len(records):
-            # the planner solved exactly this plan since the previous record (bus_tools.timing)
+            # the planner solved exactly this plan since the previous record (bus_tools.host.timing)
             interval = self._planner_watch.interval()
             if interval is not None:
-                from bus_tools.timing import plan_starved
+                from bus_tools.host.timing import plan_starved
                 record = next((r for r in reversed(records[self._records_sent:])
                                if math.isfinite(r.budget_ms)), records[-1])
                 self._plan_waits.append(interval)
@@ -290,7 +290,7 @@ class EcuNode:
         """What the ECU measured of its own real-time behaviour (None in lockstep)."""
         if self.result.mode != "realtime":
             return None
-        from bus_tools.timing import TICK_US, thread_schedstat
+        from bus_tools.host.timing import TICK_US, thread_schedstat
         response = self._response_us
         waits = self._plan_waits
         out = {"steps": len(response),

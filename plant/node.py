@@ -31,12 +31,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus_tools.bus import describe, open_bus
+from bus_tools.can.bus import describe, open_bus
 from bus_tools.core.summary import PlansSummary, RunSummary
 from bus_tools.core.tick import PERCEPTION_PERIOD_TICKS, STATUS_PERIOD_TICKS
 from bus_tools.core.trace import PLANT_FIELDS, RX_MESSAGES, Trace, vehicle_values
 from bus_tools.errors import NodeError
-from bus_tools.node_bus import NodeBus
+from bus_tools.can.node_bus import NodeBus
 
 from .scenario import Scenario
 from .world import World
@@ -363,7 +363,7 @@ class PlantNode:
                 self.tick_overrun_ns_max = max(self.tick_overrun_ns_max, over)
 
     def timing(self) -> dict:
-        """What the plant measured of its own real-time behaviour (bus_tools.timing)."""
+        """What the plant measured of its own real-time behaviour (bus_tools.host.timing)."""
         jitter = self.jitter_us
         out = {"ticks": self.world.tick, "tick_overruns": self.tick_overruns,
                "tick_overrun_us_max": self.tick_overrun_ns_max * 1e-3,
@@ -373,7 +373,7 @@ class PlantNode:
                "plan_budget_ms_min": self._plan_budget_ms_min(),
                "scheduling": self.scheduling}
         if self._loop_schedstat is not None:
-            from bus_tools.timing import thread_schedstat
+            from bus_tools.host.timing import thread_schedstat
             now = thread_schedstat()
             if now is not None:
                 out["run_queue_wait_ms"] = (now[1] - self._loop_schedstat[1]) * 1e-6
@@ -391,7 +391,7 @@ class PlantNode:
     def _try_realtime_priority(self) -> None:
         if self.settings.realtime_priority <= 0:
             return
-        from bus_tools.realtime import raise_priority
+        from bus_tools.host.realtime import raise_priority
         self.scheduling = raise_priority(self.settings.realtime_priority)
         log.info("plant loop scheduling: %s", self.scheduling)
 
@@ -409,7 +409,7 @@ class PlantNode:
                 # for milliseconds; the run's few thousand objects are collected afterwards
                 gc.collect()
                 gc.disable()
-                from bus_tools.timing import thread_schedstat
+                from bus_tools.host.timing import thread_schedstat
                 self._loop_schedstat = thread_schedstat()
                 try:
                     self._realtime_loop()
@@ -453,7 +453,7 @@ class PlantNode:
         if self.jitter_us:
             bus["tick_jitter_us_p50"] = _percentile(self.jitter_us, 50)
             bus["tick_jitter_us_p99"] = _percentile(self.jitter_us, 99)
-        from bus_tools.timing import verdict
+        from bus_tools.host.timing import verdict
         return RunSummary(
             scenario=self.scenario.name, mode=self.settings.mode,
             interface=str(self.bus_config.get("interface", "?")),

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from bus_tools.codec import load_database
+from bus_tools.can.codec import load_database
 from bus_tools.core import tick
 from bus_tools.core.summary import Outcome, PlansSummary, RunSummary
 from bus_tools.core.trace import (CONTROLLER, ECU_FIELDS, IN_PROCESS_FIELDS, PLANT_FIELDS, Trace,

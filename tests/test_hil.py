@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from bus_tools.bus import resolve_bus_config
-from bus_tools.closed_loop import run_closed_loop
-from bus_tools.netns import can_unshare, private_netns_command
+from bus_tools.can.bus import resolve_bus_config
+from bus_tools.app.closed_loop import run_closed_loop
+from bus_tools.host.netns import can_unshare, private_netns_command
 from ecu.node import EcuSettings, run_ecu
 from plant.node import PlantSettings, run_plant
 from plant.scenario import BUILTIN_SCENARIOS
@@ -144,7 +144,7 @@ def test_ctrl_c_stops_both_nodes_and_still_writes_a_marked_summary(tmp_path):
 
 @needs_netns
 def test_the_main_job_writes_one_recording_of_both_nodes_and_the_figures(tmp_path):
-    from bus_tools.recording import verify_rrd
+    from bus_tools.record.recording import verify_rrd
     rrd, figures = tmp_path / "run.rrd", tmp_path / "fig"
     summary = run_cross_process(tmp_path, "moving", "lockstep", "--rrd", str(rrd),
                                 "--figures", str(figures))

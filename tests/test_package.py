@@ -35,7 +35,7 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MOOSE_HIL_DBC")}
     env["RERUN_ANALYTICS"] = "0"
     moose = str(venv / "bin" / "moose-hil")
-    where = _run([str(python), "-c", "import bus_tools.codec as c; print(c.DEFAULT_DBC_PATH)"],
+    where = _run([str(python), "-c", "import bus_tools.can.codec as c; print(c.DEFAULT_DBC_PATH)"],
                  cwd=elsewhere, env=env, timeout=120).stdout.strip()
     assert where.startswith(str(venv)) and where.endswith("bus_tools/dbc/moose_hil.dbc")
     load = _run([moose, "busload"], cwd=elsewhere, env=env, timeout=120)
@@ -51,7 +51,7 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
             for top in ("ecu", "plant", "bus_tools") for p in (REPO / top).rglob("*.py")
             if p.name != "__init__.py"}
     assert mine <= set(modules), sorted(mine - set(modules))
-    from bus_tools.netns import can_unshare
+    from bus_tools.host.netns import can_unshare
     if not can_unshare():
         pytest.skip("a short run needs a private network namespace (root and unshare)")
     run = _run([moose, "run", "--scenario", "straight", "--until-s", "4", "--summary",
@@ -61,13 +61,13 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
 
 @pytest.mark.slow
 def test_the_launcher_leaves_no_temporary_directory(tmp_path):
-    from bus_tools.netns import can_unshare
+    from bus_tools.host.netns import can_unshare
     if not can_unshare():
         pytest.skip("moose-hil run here needs a private network namespace (root and unshare)")
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     env = dict(os.environ, TMPDIR=str(tmp), RERUN_ANALYTICS="0")
-    _run([sys.executable, "-m", "bus_tools.cli", "run", "--scenario", "straight", "--until-s",
+    _run([sys.executable, "-m", "bus_tools.app.cli", "run", "--scenario", "straight", "--until-s",
           "3", "--summary", str(tmp_path / "s.json")], env=env, timeout=600)
     assert (tmp_path / "s.json").exists()
     assert not [p.name for p in tmp.iterdir() if p.name.startswith("moose-hil-run-")]

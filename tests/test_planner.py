@@ -76,7 +76,8 @@ def test_start_state_prediction_with_braking_follows_v2_minus_2as():
 def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch):
     """SolverSettings.jit compiles the NLP's functions to C: the same iterates to rounding, and
     casadi's generated file does not land in the current directory."""
-    from ecu.planner import SolverSettings, jit_compiler
+    from bus_tools.host.compiler import jit_compiler
+    from ecu.planner import SolverSettings
     if jit_compiler(require_ccache=False) is None:
         pytest.skip("no C compiler (gcc, $CC or cc) for the planner's jit")
     monkeypatch.chdir(tmp_path)
@@ -117,7 +118,7 @@ def test_fatrop_rescue_solves_again_with_a_larger_barrier_when_the_first_attempt
 
 def test_every_plan_of_the_four_scenarios_converges_with_fatrop():
     """The right turn stalls fatrop's default barrier once (s = 28 m): the rescue converges."""
-    from bus_tools.closed_loop import run_closed_loop
+    from bus_tools.app.closed_loop import run_closed_loop
     from ecu.controller import Controller, ControllerSettings
     from ecu.planner import SolverSettings
     from plant.scenario import BUILTIN_SCENARIOS

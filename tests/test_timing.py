@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from bus_tools import netns
-from bus_tools.timing import (PlannerWatch, child_pids, plan_starved, process_schedstat,
-                              thread_schedstat, verdict)
+from bus_tools.host import netns
+from bus_tools.host.timing import (PlannerWatch, child_pids, plan_starved, process_schedstat,
+                                   thread_schedstat, verdict)
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 
@@ -168,7 +168,7 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
         if timing["valid"]:
             assert timing["reasons"] == []
             assert "cannot be trusted" not in output and "timing valid" in output
-            # a valid real-time run's log replays closely (bus_tools.replay)
+            # a valid real-time run's log replays closely (bus_tools.app.replay)
             report = tmp_path / "replay.json"
             replayed = subprocess.run([MOOSE, "replay", str(log), "--scenario", "moving",
                                        "--json", str(report)], capture_output=True, text=True,

@@ -52,7 +52,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .core.tick import TICK_S
+from ..core.tick import TICK_S
 
 log = logging.getLogger(__name__)
 

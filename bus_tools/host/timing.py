@@ -46,7 +46,7 @@ import os
 import threading
 from pathlib import Path
 
-from .core.tick import TICK_US
+from ..core.tick import TICK_US
 
 log = logging.getLogger(__name__)
 

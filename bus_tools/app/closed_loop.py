@@ -19,9 +19,9 @@ from plant.model import PlantModel
 from plant.scenario import Scenario
 from plant.world import World
 
-from .core.summary import PlansSummary, RunSummary
-from .core.tick import PERCEPTION_PERIOD_TICKS
-from .core.trace import IN_PROCESS_FIELDS, Trace, controller_values, vehicle_values
+from ..core.summary import PlansSummary, RunSummary
+from ..core.tick import PERCEPTION_PERIOD_TICKS
+from ..core.trace import IN_PROCESS_FIELDS, Trace, controller_values, vehicle_values
 
 log = logging.getLogger(__name__)
 
