@@ -7,6 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
+
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 
 CONTRACT = {

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
+
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "record",
                "replay")

@@ -13,9 +13,12 @@ from plant.scenario import BUILTIN_SCENARIOS, Scenario
 PAPER_KMH = {"right": 61.0, "left": 70.0, "moving": 63.0}
 
 
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
-def runs():
-    return {name: run_closed_loop(BUILTIN_SCENARIOS[name]) for name in BUILTIN_SCENARIOS}
+def runs(paper_runs):
+    return paper_runs
 
 
 @pytest.mark.parametrize("name", list(BUILTIN_SCENARIOS))

@@ -5,11 +5,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from bus_tools.app.closed_loop import run_closed_loop
 from ecu.controller import Controller, ControllerSettings
 from ecu.planner import MotionPlanner
 from plant.scenario import BUILTIN_SCENARIOS
+
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
 
 
 class FailingAfter(MotionPlanner):

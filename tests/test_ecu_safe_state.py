@@ -6,6 +6,7 @@ import threading
 import time
 
 import can
+import pytest
 
 from bus_tools.can.bus import open_bus, resolve_bus_config
 from bus_tools.can.codec import Parser, load_database
@@ -13,6 +14,8 @@ from bus_tools.can.node_bus import NodeBus
 from ecu.node import EcuNode, EcuSettings
 from plant.node import PlantNode, PlantSettings
 from plant.scenario import BUILTIN_SCENARIOS
+
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
 
 
 def test_stale_state_stream_stops_the_commands_and_reports_safe_state():

@@ -86,6 +86,7 @@ def run(tmp_path: Path, name: str, mode: str, faults: str, *extra: str):
 
 
 @needs_netns
+@pytest.mark.slow
 def test_moving_realtime_with_drops_and_jitter_avoids_the_moose(tmp_path):
     proc, summary, _ = run(tmp_path, "moving", "realtime", "drop=0.05,jitter_ms=1")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -103,6 +104,7 @@ def test_moving_realtime_with_drops_and_jitter_avoids_the_moose(tmp_path):
 
 
 @needs_netns
+@pytest.mark.slow
 def test_corrupted_frames_are_rejected_and_the_run_goes_on(tmp_path):
     proc, summary, _ = run(tmp_path, "straight", "lockstep", "corrupt=0.02,seed=3",
                            "--until-s", "25")
@@ -114,6 +116,7 @@ def test_corrupted_frames_are_rejected_and_the_run_goes_on(tmp_path):
 
 
 @needs_netns
+@pytest.mark.slow
 def test_ecu_that_dies_mid_run_leaves_the_plant_in_fallback(tmp_path):
     proc, summary, elapsed = run(tmp_path, "straight", "lockstep", "stop=ecu@12")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -126,6 +129,7 @@ def test_ecu_that_dies_mid_run_leaves_the_plant_in_fallback(tmp_path):
 
 
 @needs_netns
+@pytest.mark.slow
 def test_ecu_that_dies_in_real_time_is_detected_within_the_timeout(tmp_path):
     proc, summary, _ = run(tmp_path, "straight", "realtime", "stop=ecu@10")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -137,6 +141,7 @@ def test_ecu_that_dies_in_real_time_is_detected_within_the_timeout(tmp_path):
 
 
 @needs_netns
+@pytest.mark.slow
 def test_plant_that_dies_never_leaves_the_ecu_hanging(tmp_path):
     proc, summary, elapsed = run(tmp_path, "straight", "lockstep", "stop=plant@8")
     assert proc.returncode == 1
@@ -146,6 +151,7 @@ def test_plant_that_dies_never_leaves_the_ecu_hanging(tmp_path):
 
 
 @needs_netns
+@pytest.mark.slow
 def test_a_bus_that_disappears_mid_run_is_an_error_with_a_marked_summary(tmp_path):
     summary = tmp_path / "summary.json"
     script = tmp_path / "gone.sh"
@@ -171,6 +177,7 @@ def test_a_bus_that_disappears_mid_run_is_an_error_with_a_marked_summary(tmp_pat
 
 @needs_netns
 @pytest.mark.parametrize("victim", ["ecu", "plant"])
+@pytest.mark.slow
 def test_sigkill_of_one_node_never_leaves_the_other_hanging(tmp_path, victim):
     summary = tmp_path / "summary.json"
     script = tmp_path / "kill.sh"

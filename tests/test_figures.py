@@ -15,6 +15,8 @@ from bus_tools.app.closed_loop import run_closed_loop
 from bus_tools.record.figures import FIGURE_NAMES, write_figures
 from plant.scenario import BUILTIN_SCENARIOS
 
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
+
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 

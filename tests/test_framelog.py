@@ -100,6 +100,7 @@ def test_mf4_without_asammdf_says_what_is_missing():
 
 
 @pytest.mark.parametrize("command", ["run", "plant", "ecu", "record"])
+@pytest.mark.slow
 def test_cli_refuses_a_bad_log_suffix_before_it_starts(tmp_path, command):
     proc = subprocess.run([MOOSE, command, "--log", str(tmp_path / "bus.txt"),
                            "--interface", "virtual"],

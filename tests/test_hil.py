@@ -12,7 +12,6 @@ from pathlib import Path
 import pytest
 
 from bus_tools.can.bus import resolve_bus_config
-from bus_tools.app.closed_loop import run_closed_loop
 from bus_tools.host.netns import can_unshare, private_netns_command
 from ecu.node import EcuSettings, run_ecu
 from plant.node import PlantSettings, run_plant
@@ -23,9 +22,12 @@ needs_netns = pytest.mark.skipif(not can_unshare(),
                                  reason="no private network namespace (needs root and unshare -n)")
 
 
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture(scope="module")
-def in_process():
-    return {name: run_closed_loop(BUILTIN_SCENARIOS[name]).summary for name in BUILTIN_SCENARIOS}
+def in_process(paper_runs):
+    return {name: run.summary for name, run in paper_runs.items()}
 
 
 def run_on_virtual_bus(name: str, channel: str) -> dict:

@@ -135,6 +135,7 @@ needs_unshare = pytest.mark.skipif(
 
 
 @needs_unshare
+@pytest.mark.slow
 def test_private_netns_has_only_lo_and_multicast_route():
     probe = (
         "import json, os, socket, sys; sys.path.insert(0, sys.argv[1]);"
@@ -177,6 +178,7 @@ print(json.dumps([netns.interfaces(), netns.in_private_netns()]))
 
 
 @needs_unshare
+@pytest.mark.slow
 def test_a_namespace_made_by_the_user_with_unshare_is_private():
     # what a user types, without the project's marker variable: only lo, multicast routed to it
     ip = netns._which("ip")

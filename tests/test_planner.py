@@ -73,6 +73,7 @@ def test_start_state_prediction_with_braking_follows_v2_minus_2as():
     assert x[0] == 0.0 and x[1] == 0.0
 
 
+@pytest.mark.slow
 def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch):
     """SolverSettings.jit compiles the NLP's functions to C: the same iterates to rounding, and
     casadi's generated file does not land in the current directory."""
@@ -99,6 +100,7 @@ def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch)
         np.testing.assert_allclose(a.e, b.e, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_fatrop_rescue_solves_again_with_a_larger_barrier_when_the_first_attempt_stalls():
     from ecu.planner import SolverSettings
     # a first attempt capped at 5 iterations cannot converge: the rescue attempt must
@@ -116,6 +118,7 @@ def test_fatrop_rescue_solves_again_with_a_larger_barrier_when_the_first_attempt
     assert failed.attempts == 1 and not failed.success
 
 
+@pytest.mark.slow
 def test_every_plan_of_the_four_scenarios_converges_with_fatrop():
     """The right turn stalls fatrop's default barrier once (s = 28 m): the rescue converges."""
     from bus_tools.app.closed_loop import run_closed_loop

@@ -19,6 +19,8 @@ from bus_tools.record import recording as R
 from bus_tools.app.closed_loop import run_closed_loop
 from plant.scenario import BUILTIN_SCENARIOS
 
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
+
 PLANT_COLUMNS = ("tick", "time_s", "s", "e", "dpsi", "vx", "vy", "r", "delta",
                  *(f"{k}_{i}" for k in ("omega", "alpha", "Fz") for i in range(1, 5)),
                  "vx_dot", "vy_dot", "steer_rate", "T_1", "T_2", "T_3", "T_4", "obstacle_edge")

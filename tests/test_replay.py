@@ -159,6 +159,7 @@ def test_another_plant_start_diverges_at_tick_zero_and_names_the_signal(lockstep
     assert "max |replayed - recorded|: " in proc.stdout and " m/s" in proc.stdout
 
 
+@pytest.mark.slow
 def test_replay_refuses_a_log_without_frames_of_this_bus(tmp_path):
     log = tmp_path / "other.blf"
     with can.Logger(str(log)) as writer:

@@ -15,6 +15,8 @@ from ecu.node import EcuNode
 from plant.node import PlantNode, PlantSettings
 from plant.scenario import BUILTIN_SCENARIOS
 
+pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
+
 KEY = SecocConfig.from_hex("00112233445566778899aabbccddeeff")
 ROGUE_KEY = SecocConfig.from_hex("ffeeddccbbaa99887766554433221100")
 

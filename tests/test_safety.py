@@ -146,6 +146,7 @@ class FailingPlanner(MotionPlanner):
         return plan
 
 
+@pytest.mark.slow
 def test_without_any_plan_the_fallback_holds_a_right_curve_and_stops():
     """Every plan fails on the paper's right turn. The paper's schedule brakes along the path
     from detection on and leaves the road by metres; the fallback takes over once no plan has
@@ -172,6 +173,7 @@ def test_without_any_plan_the_fallback_holds_a_right_curve_and_stops():
     assert np.all(c["av_ref"][on_curve] <= -FALLBACK.min_braking_share * MU_G + 1e-9)
 
 
+@pytest.mark.slow
 def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_away():
     """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m (the grid's runaway:
     followed a plan that needs mu 2.4 at 22 m, drove 186 m off the road on its tick limit).
@@ -188,6 +190,7 @@ def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_
     assert summary["off_road_distance_m"] < 25.0
 
 
+@pytest.mark.slow
 def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
     """70 km/h, the moose 20 m ahead: the first two plans used to end at IPOPT's iteration
     limit (the friction slack's gradient, see test_planner) and the car hit the moose at
@@ -213,6 +216,7 @@ def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
     ((80.0, 24.0, 1.3, -0.005, 3.0), 0.0),  # the hand-over's braking along the path: 3.7 m
     ((90.0, 16.0, 1.6, -0.005, 3.0), 4.0),  # hits the moose at 76 km/h: was 21 m off at 50 m
 ])
+@pytest.mark.slow
 def test_no_run_ends_on_its_tick_limit_or_far_off_the_road(cell, past_edge_m):
     """The grid's worst cells end stopped. Past the edge by less than 2 m, unless the car hit
     the moose (at 76 km/h, for the last: no controller avoids that one)."""

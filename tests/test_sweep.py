@@ -404,6 +404,7 @@ def test_a_dask_cluster_gives_the_same_results_even_when_a_worker_dies(aeb_refer
     assert summary["scheduler"] == address and summary["counts"]["aeb"]["errors"] == 0
 
 
+@pytest.mark.slow
 def test_an_unreachable_scheduler_fails_fast_naming_it(tmp_path):
     spec = _write(tmp_path / "s.toml", 'base = "straight"\n')
     address = f"tcp://127.0.0.1:{_free_port()}"

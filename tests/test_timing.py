@@ -75,6 +75,7 @@ def test_a_miss_is_the_hosts_only_when_the_cpu_wait_explains_it():
     assert not plan_starved(True, math.nan, 80.0, 20.0)
 
 
+@pytest.mark.slow
 def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
     before = thread_schedstat()
     if before is None:
