@@ -401,6 +401,7 @@ class PlantNode:
         error: str | None = None
         try:
             self._wait_for_ecu()
+            log.info("run started (%s): the scenario clock runs", self.settings.mode)
             run_start = time.perf_counter()
             if self.settings.mode == "realtime":
                 self.nb.defer_log()  # a --log is written after the run, not inside a tick
@@ -475,9 +476,5 @@ class PlantNode:
 
 def run_plant(bus_config: dict, scenario: Scenario, settings: PlantSettings, recorder=None
               ) -> PlantResult:
-    node_bus = NodeBus(open_bus(bus_config), "PLANT")
-    node = PlantNode(node_bus, scenario, settings, bus_config, recorder=recorder)
-    try:
-        return node.run()
-    finally:
-        node_bus.close()
+    with NodeBus(open_bus(bus_config), "PLANT") as node_bus:
+        return PlantNode(node_bus, scenario, settings, bus_config, recorder=recorder).run()

@@ -185,10 +185,12 @@ def test_sigkill_of_one_node_never_leaves_the_other_hanging(tmp_path, victim):
     script.write_text(f"""
 {MOOSE} ecu {bus} --report {tmp_path}/ecu.json > {tmp_path}/ecu.log 2>&1 &
 ecu=$!
-{MOOSE} plant {bus} --scenario straight --mode realtime --summary {summary} \\
+{MOOSE} --debug plant {bus} --scenario straight --mode realtime --summary {summary} \\
     > {tmp_path}/plant.log 2>&1 &
 plant=$!
-sleep 4
+# kill half a second into the run (the straight run lasts 3.5 s), however long the start takes
+for i in $(seq 600); do grep -q "run started" {tmp_path}/plant.log && break; sleep 0.1; done
+sleep 0.5
 kill -9 ${victim}
 start=$(date +%s)
 wait $ecu; echo "ecu=$?"

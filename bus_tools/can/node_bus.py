@@ -38,6 +38,7 @@ class NodeBus:
         # it receives from others (udp_multicast hands a node its own frames back: not twice)
         self.frame_log = frame_log or None
         self._echoes_own = type(bus).__name__ == "UdpMulticastBus"
+        self._closed = False
         self._own_ids = {(m.frame_id, bool(m.is_extended_frame)) for m in self.db.messages
                          if node in m.senders}
 
@@ -130,7 +131,18 @@ class NodeBus:
             out["faults_applied"] = dict(self.faults.counts)
         return out
 
+    def __enter__(self) -> "NodeBus":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
     def close(self) -> None:
+        """Send what a delay fault still holds, shut the bus down, close the frame log (once:
+        a second call does nothing)."""
+        if self._closed:
+            return
+        self._closed = True
         if self.faults is not None:  # frames still held by a delay fault leave now
             try:
                 for out in self.faults.release(2**63 - 1):

@@ -37,7 +37,6 @@ import logging
 import math
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -45,7 +44,7 @@ import warnings
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -367,24 +366,6 @@ def close_all() -> None:
     """Close every stream opened by ``open_recording`` (registered with atexit)."""
     for rec in list(_OPEN):
         close_recording(rec)
-
-
-def close_on_signals(signals: Iterable[int] = (signal.SIGTERM,)) -> None:
-    """Turn ``signals`` into ``SystemExit`` so ``finally`` blocks and atexit close the recording.
-
-    Only where the signal still has its default action (a node's own handler is kept); main
-    thread only. SIGKILL cannot be caught: what was flushed before stays readable (the part file
-    then has no footer; ``merge_rrd_parts`` and ``verify_rrd`` cope with that).
-    """
-    def _exit(signum, _frame):
-        raise SystemExit(128 + signum)
-
-    for sig in signals:
-        try:
-            if signal.getsignal(sig) in (signal.SIG_DFL, None):
-                signal.signal(sig, _exit)
-        except (ValueError, OSError) as exc:  # not the main thread
-            log.debug("cannot install a handler for signal %s: %s", sig, exc)
 
 
 def merge_rrd_parts(parts: Sequence[str | Path], out: str | Path, *, timeout_s: float = 300.0) -> Path:
@@ -1193,5 +1174,5 @@ __all__ = [
     "log_columns", "derive_columns", "log_scene_static", "log_scene_columns", "log_plan",
     "log_plan_record", "log_planning", "log_run", "activation_time_s", "default_blueprint",
     "send_default_blueprint", "scene_bounds", "flush_recording", "close_recording", "close_all",
-    "close_on_signals", "merge_rrd_parts", "verify_rrd",
+    "merge_rrd_parts", "verify_rrd",
 ]

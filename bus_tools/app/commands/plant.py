@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-from pathlib import Path
 
 from ..options import (CliError, add_bus_options, add_log_option, add_recording_options,
                        add_secoc_options, bus_config, kmh_at_obstacle, open_frame_log, recorder_for,
@@ -48,9 +45,6 @@ def cmd_plant(args) -> int:
             if faults.text:
                 result.run_summary.faults = {**faults.as_dict(),
                                              "plant": node_bus.stats().get("faults_applied", {})}
-                if args.ecu_report and Path(args.ecu_report).exists():
-                    result.run_summary.faults["ecu"] = json.loads(
-                        Path(args.ecu_report).read_text()).get("faults_applied", {})
             if args.summary:
                 write_json(args.summary, result.summary)
             if args.trace:
@@ -87,7 +81,6 @@ def add_parser(sub) -> None:
     plant.add_argument("--until-s", type=float, metavar="METRES", help="end the run at this s")
     plant.add_argument("--faults", metavar="SPEC", help="fault injection, e.g. drop=0.05")
     plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
-    plant.add_argument("--ecu-report", help=argparse.SUPPRESS)
     plant.add_argument("--rt-priority", type=int, default=10,
                        help="real time: try SCHED_FIFO with this priority (0: do not)")
     plant.set_defaults(func=cmd_plant)
