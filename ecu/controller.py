@@ -3,39 +3,36 @@
 Pure with respect to time: every call gets the simulation time (integer nanoseconds) and the
 vehicle sample; the only clock read is the planner's measurement of its own solve time.
 
-Schedule (docs/controller.md, the replanning schedule; the paper's Section 3.2):
-- the obstacle is detected at the first sample with an obstacle known (the paper: s = 0, t = 0);
-- for the first 2 m: straight-line maximum braking; the first plan, for start s0 + 2, is solved
-  from a start state predicted with maximum straight-line braking;
-- while the car drives the 2 m before a plan's start ss, that plan is solved from a start state
-  predicted with (8) and the active plan's inputs; it becomes active when the car reaches ss;
-- ``synchronous`` (lockstep and the in-process runner): the solve happens at the trigger and the
-  plan is used at ss whatever its measured time; a solve longer than the budget (the time to
-  drive 2 m) is reported as missed. Otherwise (real time) the solve runs on a worker (a thread
-  or a planner process, ``planner_worker``) and a plan not ready at ss is missed: the previous plan
-  stays in use, as in the paper, until the late plan is ready (taken if the car has not yet
-  reached the next start, still counted as missed);
-- a plan that fails leaves the previous one in use; past the end of every plan, braking;
-- near standstill (predicted start speed below ``handover_speed_mps``) the problem cannot be
-  solved meaningfully: hand over to straight-line braking for good.
+Three parts, each readable and testable alone, joined here:
+- the schedule (``ecu/schedule.py``; docs/controller.md, the replanning schedule; the paper's
+  Section 3.2): the 2 m of straight-line braking from detection, a plan triggered 2 m before
+  its start ss and active from ss, missed and late plans, the hand-over to braking near
+  standstill;
+- the execution (``ecu/execution.py``): how a solve runs, ``inline`` at the trigger,
+  ``overlapped`` on a worker and waited for at ss, or against the ``deadline`` (real time: a
+  plan not ready at ss is missed, the previous one stays in use, as in the paper);
+- here: the problem of each plan (start state predicted with (8), bounds (12c)), which plans
+  become active (a failed plan leaves the previous one in use; past the end of every plan,
+  braking), the safety net (``ecu/safety.py``) and the follower (docs/controller.md, the
+  acceleration follower; the paper's Section 4).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import logging
 import math
-import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from .constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
+from .execution import ExecutionSettings, Solve, SolveExecution
 from .follower import FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step
 from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan,
                       predict_start_state)
 from .safety import (FallbackParams, PlanMonitorParams, fallback_reference, plan_departure,
                      velocity_angle, violation_beyond_start)
+from .schedule import Outcome, PlanSlot, ReplanSchedule
 
 log = logging.getLogger(__name__)
 
@@ -56,33 +53,14 @@ class ControllerSettings:
     """Table 4."""
     solver: SolverSettings = SolverSettings()
     """NLP back end."""
-    synchronous: bool = True
-    """Solve at the trigger in the caller's thread (deterministic); False: worker thread."""
-    overlap_solve: bool = False
-    """Synchronous only: solve on a worker thread while the steps go on, and wait for the plan
-    at its start ss. The same plans become active at the same samples as when solving at the
-    trigger (the problem is fixed at the trigger), but the solve hides behind the 2 m of steps
-    before ss instead of stopping them (lockstep over a bus runs that much faster)."""
+    execution: ExecutionSettings = ExecutionSettings()
+    """How the solves run (``ecu/execution.py``): ``inline`` at the trigger (deterministic),
+    ``overlapped`` on a worker and waited for at the plan's start (the same plans at the same
+    samples), or ``deadline`` (real time: a plan not ready at its start is missed); on a thread
+    or a process; and whether a trigger waits for the step's output (``defer_trigger``)."""
     predictive_obstacle: bool = False
     """Move the observed obstacle edge to where it will be when the car gets there (off: the
     paper uses the observed position at planning time)."""
-    planner_worker: str = "thread"
-    """Where a worker solves (real time, or ``overlap_solve``): ``thread`` in this process, or
-    ``process``: a separate process with its own planner, built from ``planner`` and
-    ``solver`` (the ``planner`` given to the Controller then only places the nodes). A thread shares the GIL, and the
-    planner's Python and argument conversion around each solve (about 1 ms in pieces of
-    0.2-0.4 ms) then delays the 1 kHz loop; a process costs one start (about 1 s) and the
-    pickling of each problem and plan (tens of microseconds)."""
-    defer_trigger: bool = True
-    """Start a plan (predict its start state, bound the problem, hand it to the worker) only in
-    ``after_output``, which the caller makes once the command is out (the ECU: on the bus):
-    a trigger then does not delay that tick's command. The same plans either way (a plan
-    starts 2 m later); only the hand-over to braking near standstill, decided at a trigger,
-    takes effect one step later. False: the trigger runs inside ``step``."""
-    planner_thread_nice: int = 0
-    """Real time: nice value of the planner's worker thread (the loop itself runs SCHED_FIFO or
-    at a negative nice where permitted; a positive value here starves the planner whenever
-    another process wants the CPU)."""
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
     kind: str = "paper"
@@ -94,7 +72,7 @@ class ControllerSettings:
     the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
     deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
     solving at the
-    trigger (``synchronous``), the first plan starts at detection from the measured state
+    trigger (not ``ExecutionSettings.deadline``), the first plan starts at detection from the measured state
     instead of after 2 m of straight braking."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
@@ -159,60 +137,11 @@ class SafetyEvent:
     reason: str
 
 
-@dataclass
-class _Pending:
-    start_s_m: float
-    triggered_s_m: float
-    triggered_time_s: float
-    budget_s: float
-    plan: Plan | None = None
-    future: concurrent.futures.Future | None = None
-
-
 def plan_is_usable(plan: Plan) -> bool:
     """A converged plan, or one whose solver stalled at an iterate feasible to 1e-6."""
     if plan.success:
         return True
     return plan.status in _NEAR_CONVERGED and plan.max_violation <= _FEASIBILITY_TOL
-
-
-def _planner_thread_init(nice: int) -> None:
-    """The planner's worker thread: normal scheduling (it inherits the loop's real-time policy
-    otherwise), so the 1 kHz loop always preempts a solve; a late plan is covered by the
-    previous one, a late command by nothing."""
-    from bus_tools.host.realtime import normal_priority
-    normal_priority(nice)
-
-
-_WORKER_PLANNER: MotionPlanner | None = None
-
-
-def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettings) -> None:
-    """A planner process: normal scheduling, its own planner, built and warmed up once. It
-    dies with the ECU (which may be killed, or stop dead by fault injection) and leaves Ctrl-C
-    to the ECU, which shuts it down."""
-    global _WORKER_PLANNER
-    import signal
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        import ctypes
-        pr_set_pdeathsig = 1
-        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the pool's own EOF handling remains
-        log.debug("no PR_SET_PDEATHSIG for the planner process", exc_info=True)
-    if os.getppid() == 1:  # the ECU died before prctl took effect
-        os._exit(1)
-    _planner_thread_init(nice)
-    _WORKER_PLANNER = MotionPlanner(params, solver)
-    _WORKER_PLANNER.warm_up()
-
-
-def _solve_in_process(start_s, start_state, kappa, emin, emax, previous):
-    return _WORKER_PLANNER.solve(start_s, start_state, kappa, emin, emax, previous=previous)
-
-
-def _ready_in_process() -> bool:
-    return _WORKER_PLANNER is not None
 
 
 class Controller:
@@ -229,36 +158,17 @@ class Controller:
         self.first_plan: Plan | None = None
         self.plans: list[Plan] = []
         self.records: list[PlanRecord] = []
-        self._pending: _Pending | None = None
-        self._next_trigger_s: float | None = None
+        self.schedule = ReplanSchedule(settings.planner.replan_distance_m,
+                                       settings.handover_speed_mps,
+                                       deadline=settings.execution.deadline)
+        """When plans are triggered and become active (``ecu/schedule.py``)."""
+        self.solves = SolveExecution(settings.execution, self.planner, settings.planner,
+                                     settings.solver)
+        """How they are solved (``ecu/execution.py``)."""
+        self._solve: Solve | None = None  # the pending plan's solve
         self._last_solved: Plan | None = None
-        self._handed_over = False
         self._braking_alone = False  # robust: braking alone stops the car short of the obstacle
-        self._worker_future: concurrent.futures.Future | None = None
         self._deferred_trigger: tuple | None = None
-        threaded = not settings.synchronous or settings.overlap_solve
-        self._executor: concurrent.futures.Executor | None = None
-        self._solve_fn = self.planner.solve
-        if threaded and settings.planner_worker == "process":
-            import multiprocessing
-            # spawn, not fork: the node may run threads (the recorder's) that fork would copy
-            # in whatever state they are
-            self._executor = concurrent.futures.ProcessPoolExecutor(
-                1, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_planner_process_init,
-                initargs=(settings.planner_thread_nice, settings.planner, settings.solver))
-            self._solve_fn = _solve_in_process
-            # start it and wait for its planner now, not at the first trigger
-            if not self._executor.submit(_ready_in_process).result(timeout=300):
-                raise RuntimeError("the planner process did not build its planner")
-        elif threaded:
-            if settings.planner_worker != "thread":
-                raise ValueError(f"planner_worker {settings.planner_worker!r}: expected "
-                                 "'thread' or 'process'")
-            self._executor = concurrent.futures.ThreadPoolExecutor(
-                1, thread_name_prefix="planner", initializer=_planner_thread_init,
-                initargs=(settings.planner_thread_nice,))
-            self._executor.submit(lambda: None).result()  # the thread exists before the clock
         self.last_output: FollowerOutput | None = None
         self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)
         # the safety net (ControllerSettings.safety_net)
@@ -268,8 +178,7 @@ class Controller:
         self._now = (0.0, 0.0, 0.0, 0.0, 0.0)  # time, s, e, sigma, speed of this step
 
     def close(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
+        self.solves.close()
 
     # -- knowledge -----------------------------------------------------------------------------
     def set_road(self, road: RoadKnowledge) -> None:
@@ -280,7 +189,7 @@ class Controller:
 
     @property
     def handed_over(self) -> bool:
-        return self._handed_over
+        return self.schedule.handed_over
 
     # -- planning ------------------------------------------------------------------------------
     def _problem(self, start_s: float, start_state: np.ndarray, time_s: float
@@ -296,80 +205,58 @@ class Controller:
         return drivable_bounds(self.road, self.obstacle, nodes, time_s, node_times,
                                self.settings.predictive_obstacle)
 
-    def _trigger(self, s: float, state_now: np.ndarray, time_s: float, speed: float) -> None:
+    def _trigger(self, s: float, state_now: np.ndarray, time_ns: int, speed: float) -> None:
         p = self.settings.planner
-        # the next start on the 2 m grid that the car has not reached yet: after a late plan the
-        # trigger may come later than its grid point, and a start already passed is skipped
-        steps = math.floor((s - self._next_trigger_s) / p.replan_distance_m + 1e-9)
-        if steps > 0:
-            for k in range(steps):
-                skipped = self._next_trigger_s + (k + 1) * p.replan_distance_m
-                self.records.append(PlanRecord(-1, skipped, s, time_s, math.nan, -1,
-                                               "skipped_solver_busy", False, math.nan, math.nan,
-                                               math.nan, True, False))
-            self._next_trigger_s += steps * p.replan_distance_m
-        start_s = self._next_trigger_s + p.replan_distance_m
+        time_s = time_ns * 1e-9
+        start = self.schedule.next_start(s)
+        for skipped in start.skipped_s_m:
+            self.records.append(PlanRecord(-1, skipped, s, time_s, math.nan, -1,
+                                           "skipped_solver_busy", False, math.nan, math.nan,
+                                           math.nan, True, False))
+        start_s = start.start_s_m
         reference_plan = self.active if self.active is not None else braking_plan(s, speed, p)
         start_state = predict_start_state(p, reference_plan, self.road.kappa_at, s, state_now,
                                           start_s)
         start_speed = math.sqrt(max(start_state[2], 0.0))
-        if start_speed < self.settings.handover_speed_mps:
+        if self.schedule.hand_over(start_speed):
             log.info("predicted start speed %.2f m/s < %.2f m/s at s=%.1f: handing over to "
                      "straight-line braking", start_speed, self.settings.handover_speed_mps,
                      start_s)
-            self._handed_over = True
             self.active = braking_plan(s, speed, p, status="handover_braking")
             return
-        budget = p.replan_distance_m / max(speed, 0.1)
-        pending = _Pending(start_s, s, time_s, budget)
         previous = self._last_solved
         kappa, emin, emax = self._problem(start_s, start_state, time_s)
-        if self._executor is None:
-            pending.plan = self.planner.solve(start_s, start_state, kappa, emin, emax,
-                                              previous=previous)
-        else:
-            pending.future = self._executor.submit(self._solve_fn, start_s, start_state,
-                                                   kappa, emin, emax, previous)
-            self._worker_future = pending.future
-        self._pending = pending
-        self._next_trigger_s = start_s
+        self._solve = self.solves.solve(start_s, start_state, kappa, emin, emax, previous)
+        self.schedule.schedule(start_s, s, time_ns, speed)
 
-    def _record(self, pending: _Pending, plan: Plan | None, missed: bool, used: bool) -> None:
-        budget_ms = pending.budget_s * 1e3
+    def _record(self, slot: PlanSlot, plan: Plan | None, missed: bool, used: bool) -> None:
+        budget_ms = slot.budget_s * 1e3
         if plan is None:
-            self.records.append(PlanRecord(-1, pending.start_s_m, pending.triggered_s_m,
-                                           pending.triggered_time_s, math.nan, -1, "late",
+            self.records.append(PlanRecord(-1, slot.start_s_m, slot.triggered_s_m,
+                                           slot.triggered_time_s, math.nan, -1, "late",
                                            False, math.nan, math.nan, budget_ms, True, False))
             return
         self.records.append(PlanRecord(
-            plan.plan_id, plan.start_s_m, pending.triggered_s_m, pending.triggered_time_s,
+            plan.plan_id, plan.start_s_m, slot.triggered_s_m, slot.triggered_time_s,
             plan.solve_s * 1e3, plan.iterations, plan.status, plan_is_usable(plan),
             plan.mu, plan.objective, budget_ms, missed, used))
 
     def _activate(self, s: float) -> None:
-        pending = self._pending
-        if pending is None or s < pending.start_s_m:
+        if self.schedule.pending is None:
             return
-        plan = pending.plan
-        late = False
-        if plan is None and pending.future is not None and self.settings.synchronous:
-            plan = pending.future.result()  # overlap_solve: wait, as if solved at the trigger
-        elif plan is None and pending.future is not None:
-            if not pending.future.done():
-                # not ready at its start: the previous plan stays in use (the paper). The late
-                # plan is still taken once it is ready, as long as the car has not reached the
-                # next start; it counts as missed either way.
-                if s < pending.start_s_m + self.settings.planner.replan_distance_m:
-                    return
-                self._pending = None
-                pending.future.add_done_callback(self._late_done)
-                self._record(pending, None, missed=True, used=False)
-                return
-            plan = pending.future.result()
-            late = s > pending.start_s_m + 0.05  # it became ready after the car passed ss
-        self._pending = None
+        activation = self.schedule.activation(s, ready=self._solve.ready())
+        if activation is None or activation.outcome is Outcome.WAIT:
+            return  # not ready at its start: the previous plan stays in use (the paper)
+        solve, self._solve = self._solve, None
+        if activation.outcome is Outcome.MISSED:
+            # still not ready at the next start: given up, the previous plan stays in use; a
+            # plan that comes in later still warm-starts the next
+            solve.when_done(self._late_done)
+            self._record(activation.slot, None, missed=True, used=False)
+            return
+        plan = solve.result()  # overlapped: waits, as if solved at the trigger
         usable = plan_is_usable(plan)
-        missed = late or plan.solve_s > pending.budget_s
+        missed = activation.slot.missed(plan.solve_s, late=activation.outcome is Outcome.LATE)
         self._last_solved = plan if usable else self._last_solved
         if usable and plan.best_effort:
             usable = self._best_effort_acceptable(plan)
@@ -383,14 +270,9 @@ class Controller:
             if self.first_plan is None:
                 self.first_plan = plan
             self.plans.append(plan)
-        self._record(pending, plan, missed=missed, used=usable)
+        self._record(activation.slot, plan, missed=missed, used=usable)
 
-    def _late_done(self, future: concurrent.futures.Future) -> None:
-        try:
-            plan = future.result()
-        except Exception:  # noqa: BLE001 - a failed late plan is only logged
-            log.exception("late plan failed")
-            return
+    def _late_done(self, plan: Plan) -> None:
         if plan_is_usable(plan):
             self._last_solved = plan
 
@@ -517,19 +399,16 @@ class Controller:
         aeb = self.settings.kind == "aeb"
         if aeb and self.obstacle is not None and self.active is None:
             self.active = braking_plan(s, speed, p, plan_id=0, status="aeb_braking")
-        if self.road is not None and self.obstacle is not None and not self._handed_over \
-                and not aeb:
-            if self._next_trigger_s is None:
-                self._next_trigger_s = s  # detection: the first 2 m are straight-line braking
+        if self.road is not None and self.obstacle is not None and \
+                not self.schedule.handed_over and not aeb:
+            if self.schedule.detect(s):  # the first 2 m are straight-line braking
                 self.active = braking_plan(s, speed, p, plan_id=0)
                 if self.settings.kind == "robust":
-                    self._robust_detection(s, e, self._now[3], time_s, speed)
+                    self._robust_detection(s, e, self._now[3], time_ns, speed)
             self._activate(s)
-            worker_busy = self._worker_future is not None and not self._worker_future.done()
-            if self._pending is None and s >= self._next_trigger_s and not self._handed_over \
-                    and not worker_busy:
-                trigger = (s, np.array([e, self._now[3], speed**2]), time_s, speed)
-                if self.settings.defer_trigger:
+            if self.schedule.trigger_due(s, solver_busy=self.solves.busy()):
+                trigger = (s, np.array([e, self._now[3], speed**2]), time_ns, speed)
+                if self.settings.execution.defer_trigger:
                     self._deferred_trigger = trigger
                 else:
                     self._trigger(*trigger)
@@ -552,14 +431,13 @@ class Controller:
         self.last_output = out
         return out
 
-    def _robust_detection(self, s: float, e: float, sigma: float, time_s: float,
+    def _robust_detection(self, s: float, e: float, sigma: float, time_ns: int,
                           speed: float) -> None:
         """``robust`` at detection: brake as ``aeb`` does when that alone stops the car short of
         the obstacle (never worse than braking); else solve the first plan from here and now,
         so that the swerve starts at once (the 2 m of straight braking cost 0.1-0.26 m of
         lateral offset at the moose: README, why the car lags its plans)."""
         st = self.settings
-        p = st.planner
         fo = st.follower
         deceleration = fo.gamma_t * (sum(fo.mux) / len(fo.mux)) * fo.gravity_mps2
         stopping_m = speed * st.robust_brake_delay_s + speed**2 / (2 * deceleration)
@@ -567,18 +445,19 @@ class Controller:
             log.info("robust: braking alone stops in %.1f m, %.1f m short of the obstacle",
                      stopping_m, self.obstacle.from_s_m - s - stopping_m)
             self._braking_alone = True
-            self._handed_over = True  # no planning
+            self.schedule.hand_over_now()  # no planning
             return
-        if not st.synchronous:
+        if st.execution.deadline:
             return  # in real time a plan needs its solve time: the paper's schedule
         start_state = np.array([e, sigma, speed**2])
-        pending = _Pending(s, s, time_s, p.replan_distance_m / max(speed, 0.1))
-        kappa, emin, emax = self._problem(s, start_state, time_s)
-        pending.plan = self.planner.solve(s, start_state, kappa, emin, emax, previous=None)
-        self._pending = pending  # activated at once by _activate, recorded like any plan
+        kappa, emin, emax = self._problem(s, start_state, time_ns * 1e-9)
+        self._solve = self.solves.solve_inline(s, start_state, kappa, emin, emax, previous=None)
+        # activated at once by _activate, recorded like any plan
+        self.schedule.schedule_at_detection(s, time_ns, speed)
 
     def after_output(self) -> None:
-        """With ``defer_trigger``: start the plan that this step's sample triggered."""
+        """With ``ExecutionSettings.defer_trigger``: start the plan that this step's sample
+        triggered."""
         trigger, self._deferred_trigger = self._deferred_trigger, None
         if trigger is not None:
             self._trigger(*trigger)

@@ -3,9 +3,13 @@
 Loop: announce itself (ECU_STATUS ready) until the plant starts; learn the road (ENV_ROAD) and
 the obstacle (ENV_OBSTACLE); answer every PLANT_STATE with an ECU_COMMAND that echoes the tick;
 publish the plan diagnostics (ECU_PLAN_DIAG) per plan and the reference (ECU_REFERENCE) at
-100 Hz. The mode comes from the plant's PLANT_STATUS: in lockstep the planner solves in this
-thread or on a worker thread it waits for (deterministic: the plant waits), in real time in a
-planner process of its own (docs/bus.md, the node loops).
+100 Hz. The mode comes from the plant's PLANT_STATUS; it picks how the planner's solves run
+(``EcuSettings.execution_for``, ``ecu/execution.py``): in lockstep overlapped on a worker and
+waited for at each plan's start (deterministic: the plant waits), in real time against the
+deadline in a planner process (docs/bus.md, the node loops).
+
+Every value the ECU sends saturates at its signal's range in the DBC, and the plan status is
+coded by the DBC's value table (``EcuSignals``): the bus contract is read, not copied.
 
 Safe state: when no valid PLANT_STATE arrives for ``state_timeout_ms`` the ECU stops commanding
 (no ECU_COMMAND at all) and reports ``safe_state`` in ECU_STATUS. It does not keep sending the
@@ -32,15 +36,14 @@ from bus_tools.core.trace import ECU_FIELDS, Trace, controller_values
 from bus_tools.errors import NodeError
 from bus_tools.can.node_bus import NodeBus
 
+from .bus_contract import EcuSignals
 from .constraints import ObstacleKnowledge, RoadKnowledge
 from .controller import Controller, ControllerSettings
+from .execution import ExecutionMode, ExecutionSettings
 from .follower import Measurement
 from .planner import MotionPlanner
 
 log = logging.getLogger(__name__)
-
-_STATUS_CODES = {"solved": 0, "failed": 1, "late": 2, "handover_braking": 3,
-                 "max_iterations": 4, "infeasible": 5}
 
 
 @dataclass(frozen=True)
@@ -48,7 +51,8 @@ class EcuSettings:
     """How the ECU node runs."""
 
     controller: ControllerSettings = ControllerSettings()
-    """Planner, follower and solver settings (the mode's synchronous flag is set from the bus)."""
+    """Planner, follower and solver settings (their ``execution`` is the bus mode's:
+    ``lockstep_execution`` or ``realtime_execution``)."""
     state_timeout_ms: float = 100.0
     """Real time: no valid PLANT_STATE for this long (wall time, counted from the ECU's last
     answer) while running: safe state."""
@@ -70,16 +74,22 @@ class EcuSettings:
     realtime_backend: str | None = None
     """Real time: the NLP back end to plan with, if not the one the ECU was started with (the
     CLI's ``--planner-backend auto`` gives fatrop here, plain IPOPT in lockstep)."""
-    realtime_planner_worker: str = "process"
-    """Real time: where the planner solves, ``process`` (its own GIL: the 1 kHz loop never
-    waits for the planner's Python) or ``thread`` (see ``ControllerSettings.planner_worker``)."""
     realtime_priority: int = 10
     """Real time: the 1 kHz loop tries SCHED_FIFO with this priority, else nice -5 (0: do not
     try; the loop stays at normal priority)."""
-    lockstep_overlap_solve: bool = True
-    """Lockstep: solve each plan on a worker thread while the ticks before its start go on,
-    and wait for it at its start (the same plans at the same ticks; see
-    ``ControllerSettings.overlap_solve``). False: the ticks stop while the plan is solved."""
+    lockstep_execution: ExecutionSettings = ExecutionSettings(ExecutionMode.OVERLAPPED)
+    """Lockstep: how the solves run. ``overlapped`` (the default): each plan is solved on a
+    worker thread while the ticks before its start go on, and waited for at its start (the
+    same plans at the same ticks as ``inline``, where the ticks stop while it is solved)."""
+    realtime_execution: ExecutionSettings = ExecutionSettings(ExecutionMode.DEADLINE,
+                                                              worker="process")
+    """Real time: how the solves run. ``deadline``, in a planner ``process`` (its own GIL: the
+    1 kHz loop never waits for the planner's Python) or a ``thread``."""
+
+    def execution_for(self, mode: str) -> ExecutionSettings:
+        """How the solves run in the bus mode ``mode`` (PLANT_STATUS.mode): real time or, for
+        anything else, lockstep."""
+        return self.realtime_execution if mode == "realtime" else self.lockstep_execution
 
 
 @dataclass
@@ -97,18 +107,6 @@ class EcuResult:
 
     def columns(self) -> dict[str, np.ndarray]:
         return self.trace.columns()
-
-
-def _status_code(record) -> int:
-    if record.status in ("late", "skipped_solver_busy"):
-        return _STATUS_CODES["late"]
-    if record.success:
-        return _STATUS_CODES["solved"]
-    if "Maximum_Iterations" in record.status:
-        return _STATUS_CODES["max_iterations"]
-    if "Infeasible" in record.status:
-        return _STATUS_CODES["infeasible"]
-    return _STATUS_CODES["failed"]
 
 
 def _finite(value: float, default: float = 0.0) -> float:
@@ -134,6 +132,15 @@ class EcuNode:
         self.controller: Controller | None = None
         self.result = EcuResult()
         self.recorder = recorder
+        self.signals = EcuSignals(node_bus.db)
+        """The ranges the ECU saturates its values at and the plan status codes, from the DBC."""
+        self.steer_rate_range = self.signals.range("ECU_COMMAND", "steer_rate")
+        """ECU_COMMAND.steer_rate is sent saturated at this (the DBC's range)."""
+        self.brake_torque_ranges = [
+            (low, min(high, 0.0)) for low, high in
+            (self.signals.range("ECU_COMMAND", f"brake_torque_{i}") for i in (1, 2, 3, 4))]
+        """ECU_COMMAND.brake_torque_1..4 are sent saturated at these: the DBC's ranges, up to
+        0 N m (a brake only brakes, whatever margin the DBC leaves above 0)."""
         self._road_segments: dict[int, tuple[float, float, float, float]] = {}
         self._road_count: int | None = None
         self._obstacle: ObstacleKnowledge | None = None
@@ -175,19 +182,18 @@ class EcuNode:
     def _ensure_controller(self, mode: str) -> None:
         if self.controller is not None:
             return
-        synchronous = mode != "realtime"
-        worker = (self.settings.controller.planner_worker if synchronous
-                  else self.settings.realtime_planner_worker)
+        realtime = mode == "realtime"
+        execution = self.settings.execution_for(mode)
         solver = self.planner.settings
         backend = self.settings.realtime_backend
-        if not synchronous and backend and backend != solver.backend:
+        if realtime and backend and backend != solver.backend:
             log.info("real time: planning with %s instead of %s", backend, solver.backend)
             solver = replace(solver, backend=backend)
-            if worker != "process":  # a planner process builds its own from ``solver``
+            if not execution.in_planner_process:  # a planner process builds its own
                 self.planner = MotionPlanner(self.planner.params, solver)
                 self.planner.warm_up()
         self.planner_backend = solver.backend
-        if not synchronous:
+        if realtime:
             self.nb.defer_log()  # a --log is written after the run, not inside a tick
             from bus_tools.host.realtime import raise_priority
             if self.settings.realtime_priority > 0:
@@ -199,15 +205,14 @@ class EcuNode:
             # when the planner thread holds the GIL in its Python parts, the loop waits at most
             # this long for it (the default 5 ms would make a command late)
             sys.setswitchinterval(0.0002)
-        settings = replace(self.settings.controller, synchronous=synchronous,
-                           overlap_solve=synchronous and self.settings.lockstep_overlap_solve,
-                           planner_worker=worker, planner=self.planner.params, solver=solver)
+        settings = replace(self.settings.controller, execution=execution,
+                           planner=self.planner.params, solver=solver)
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
-        if not synchronous:
+        if realtime:
             from bus_tools.host.timing import PlannerWatch, child_pids, thread_schedstat
             self._loop_schedstat = thread_schedstat()
-            planners = child_pids("multiprocessing") if worker == "process" else []
+            planners = child_pids("multiprocessing") if execution.in_planner_process else []
             if len(planners) == 1:
                 self._planner_watch = PlannerWatch(planners[0])
             else:
@@ -216,9 +221,7 @@ class EcuNode:
         if self._road is not None:
             self.controller.set_road(self._road)
         self.controller.set_obstacle(self._obstacle)
-        log.info("controller ready, mode %s (planner %s)", mode,
-                 "synchronous" if synchronous and not settings.overlap_solve
-                 else f"on a worker {settings.planner_worker}")
+        log.info("controller ready, mode %s (planner %s)", mode, execution.describe())
 
     # -- the state frame -----------------------------------------------------------------------
     def _on_state(self, sig: dict) -> None:
@@ -236,8 +239,9 @@ class EcuNode:
             # no road yet: brake straight (the controller needs the road to plan)
             controller.set_road(RoadKnowledge((0.0,), (0.0,), 2.5, -2.5))
         out = controller.step(tick * TICK_NS, sig["s"], sig["e"], meas, dt_s)
-        steer = _clip(out.steer_rate_radps, -10.0, 10.0)
-        torques = [_clip(t, -10000.0, 0.0) for t in out.brake_torque_nm]
+        steer = _clip(out.steer_rate_radps, *self.steer_rate_range)
+        torques = [_clip(t, low, high)
+                   for t, (low, high) in zip(out.brake_torque_nm, self.brake_torque_ranges)]
         self.nb.send("ECU_COMMAND", {"tick_answered": tick, "steer_rate": steer,
                                      "brake_torque_1": torques[0], "brake_torque_2": torques[1],
                                      "brake_torque_3": torques[2], "brake_torque_4": torques[3]})
@@ -248,10 +252,14 @@ class EcuNode:
         self.result.trace.append((tick, tick * TICK_S, sig["s"], steer, *torques,
                                   *controller_values(controller.last_reference, out, plan_id)))
         if self._states_seen % self.settings.reference_period_ticks == 0:
+            clip = self.signals.clip
             self.nb.send("ECU_REFERENCE", {
-                "theta_s": _clip(out.theta_s, -8, 8), "av": _clip(av, -50, 50),
-                "a_perp": _clip(a_perp, -50, 50), "sigma": _clip(sigma, -2, 2),
-                "lambda": out.lambda_, "Mz_des": _clip(out.mz_des, -10000, 10000)})
+                "theta_s": clip("ECU_REFERENCE", "theta_s", out.theta_s),
+                "av": clip("ECU_REFERENCE", "av", av),
+                "a_perp": clip("ECU_REFERENCE", "a_perp", a_perp),
+                "sigma": clip("ECU_REFERENCE", "sigma", sigma),
+                "lambda": clip("ECU_REFERENCE", "lambda", out.lambda_),
+                "Mz_des": clip("ECU_REFERENCE", "Mz_des", out.mz_des)})
         if self._states_seen % self.settings.status_period_ticks == 0:
             self._send_status("running")
         self._send_new_plan_diagnostics()
@@ -275,16 +283,24 @@ class EcuNode:
         while self._records_sent < len(records):
             record = records[self._records_sent]
             self._records_sent += 1
-            solve_ms = _finite(record.solve_ms)
-            self.nb.send("ECU_PLAN_DIAG", {
-                "plan_id": max(record.plan_id, 0) % 65536,
-                "objective": _clip(_finite(record.objective), -1e37, 1e37),
-                "start_s": _clip(record.start_s_m, 0, 335), "solve_ms": _clip(solve_ms, 0, 10000),
-                "iterations": max(record.iterations, 0) % 65536,
-                "status": _status_code(record), "missed": int(record.missed),
-                "mu": _clip(_finite(record.mu), -5, 5),
-                "budget_ms": _clip(_finite(record.budget_ms), 0, 10000),
-                "slack_ms": _clip(_finite(record.budget_ms) - solve_ms, -10000, 10000)})
+            self.nb.send("ECU_PLAN_DIAG", self._plan_diagnostics(record))
+
+    def _plan_diagnostics(self, record) -> dict:
+        """The ECU_PLAN_DIAG signals of one plan record, each within its DBC range."""
+        clip, counter = self.signals.clip, self.signals.counter
+        diag = "ECU_PLAN_DIAG"
+        solve_ms = _finite(record.solve_ms)
+        budget_ms = _finite(record.budget_ms)
+        return {
+            "plan_id": counter(diag, "plan_id", max(record.plan_id, 0)),
+            "objective": clip(diag, "objective", _finite(record.objective)),
+            "start_s": clip(diag, "start_s", record.start_s_m),
+            "solve_ms": clip(diag, "solve_ms", solve_ms),
+            "iterations": counter(diag, "iterations", max(record.iterations, 0)),
+            "status": self.signals.plan_status_code(record), "missed": int(record.missed),
+            "mu": clip(diag, "mu", _finite(record.mu)),
+            "budget_ms": clip(diag, "budget_ms", budget_ms),
+            "slack_ms": clip(diag, "slack_ms", budget_ms - solve_ms)}
 
     def timing(self) -> dict | None:
         """What the ECU measured of its own real-time behaviour (None in lockstep)."""
@@ -310,8 +326,8 @@ class EcuNode:
         return out
 
     def _send_status(self, state: str, error: str = "none") -> None:
-        self.nb.send("ECU_STATUS", {"state": state, "plans_done": len(
-            self.controller.records) % 65536 if self.controller else 0,
+        self.nb.send("ECU_STATUS", {"state": state, "plans_done": self.signals.counter(
+            "ECU_STATUS", "plans_done", len(self.controller.records)) if self.controller else 0,
             "last_error_code": error})
 
     # -- the loop ------------------------------------------------------------------------------

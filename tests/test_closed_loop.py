@@ -123,17 +123,19 @@ def test_predictive_obstacle_option_exploits_the_walking_moose_and_stays_safe(ru
 
 @pytest.mark.parametrize("worker", ["thread", "process"])
 def test_overlapped_solve_gives_the_same_run_as_solving_at_the_trigger(runs, worker):
-    """overlap_solve (lockstep over a bus) solves on a worker (a thread, or a process with its
-    own planner) and waits at ss: every plan is the same problem, active from the same tick, so the run is
-    the same to the bit."""
+    """The overlapped execution (lockstep over a bus) solves on a worker (a thread, or a process
+    with its own planner) and waits at ss: every plan is the same problem, active from the same
+    tick, so the run is the same to the bit."""
     from ecu.controller import Controller, ControllerSettings
-    controller = Controller(ControllerSettings(overlap_solve=True, planner_worker=worker))
+    from ecu.execution import ExecutionMode, ExecutionSettings
+    controller = Controller(ControllerSettings(
+        execution=ExecutionSettings(ExecutionMode.OVERLAPPED, worker=worker)))
     try:
         overlapped = run_closed_loop(BUILTIN_SCENARIOS["moving"], controller=controller)
     finally:
         controller.close()
     reference = runs["moving"]
-    assert controller._executor is not None  # really threaded
+    assert controller.solves.has_worker  # really on a worker
     ours, theirs = overlapped.trace.columns(), reference.trace.columns()
     assert len(ours["tick"]) == len(theirs["tick"])
     for column in ("s", "e", "vx", "vy", "steer_rate", "T_1", "T_4", "plan_id"):
@@ -146,7 +148,9 @@ def test_a_deferred_trigger_makes_the_same_plans(runs):
     """defer_trigger (the default) starts a plan after the step's output: the same problems
     and plans as a trigger inside the step, the same run until the hand-over near standstill."""
     from ecu.controller import ControllerSettings
-    inline = run_closed_loop(BUILTIN_SCENARIOS["left"], ControllerSettings(defer_trigger=False))
+    from ecu.execution import ExecutionSettings
+    inline = run_closed_loop(BUILTIN_SCENARIOS["left"], ControllerSettings(
+        execution=ExecutionSettings(defer_trigger=False)))
     deferred = runs["left"]
     assert [(r.plan_id, r.start_s_m, r.objective) for r in inline.controller.records] == \
         [(r.plan_id, r.start_s_m, r.objective) for r in deferred.controller.records]

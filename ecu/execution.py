@@ -1,0 +1,234 @@
+"""How the controller's solves run: at the trigger, on a worker while the steps go on, or on a
+worker against the deadline; on a thread or in a process of its own.
+
+The replanning schedule (when a plan is triggered, for which start, when it becomes active) is
+``ecu/schedule.py`` and is the same in every mode; only the time a solve takes, and so what a
+slow solve does to the loop, differs (docs/bus.md, the two timing modes; docs/controller.md,
+the replanning schedule):
+
+- ``inline``: solved at the trigger in the caller's thread; the plan is used at its start ss
+  whatever its measured time (deterministic; the in-process runner);
+- ``overlapped``: solved on a worker while the steps go on, waited for at ss: the same plans
+  become active at the same samples as ``inline`` (the problem is fixed at the trigger), but
+  the solve hides behind the 2 m of steps before ss (lockstep over a bus);
+- ``deadline``: solved on a worker; a plan not ready at ss is missed (real time).
+
+A worker is a thread (CasADi releases the GIL inside IPOPT, but the planner's Python around each
+solve then holds the 1 kHz loop for 0.2-0.4 ms at a time) or a process with its own planner
+(one start, about 1 s, and the pickling of each problem and plan, tens of microseconds).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import enum
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .planner import MotionPlanner, Plan, PlannerParams, SolverSettings
+
+log = logging.getLogger(__name__)
+
+PLANNER_PROCESS_START_TIMEOUT_S = 300.0
+"""How long the ECU waits for a planner process to build and warm up its planner."""
+
+WORKERS = ("thread", "process")
+
+
+class ExecutionMode(str, enum.Enum):
+    """How a solve runs (module docstring)."""
+
+    INLINE = "inline"
+    OVERLAPPED = "overlapped"
+    DEADLINE = "deadline"
+
+
+@dataclass(frozen=True)
+class ExecutionSettings:
+    """How the controller's solves run: one named mode, where a worker solves, and when a
+    trigger starts its plan."""
+
+    mode: ExecutionMode = ExecutionMode.INLINE
+    """``inline`` (at the trigger, in the caller's thread), ``overlapped`` (on a worker,
+    waited for at the plan's start) or ``deadline`` (on a worker, missed when not ready at its
+    start: real time). A string names a mode too."""
+    worker: str = "thread"
+    """``overlapped`` and ``deadline``: ``thread`` in this process, or ``process``: a separate
+    process with its own planner, built from ``ControllerSettings.planner`` and ``solver``
+    (the planner given to the Controller then only places the nodes)."""
+    defer_trigger: bool = True
+    """Start a plan (predict its start state, bound the problem, hand it to the solve) only in
+    ``Controller.after_output``, which the caller makes once the command is out (the ECU: on the
+    bus): a trigger then does not delay that tick's command. The same plans either way (a plan
+    starts 2 m later); only the hand-over to braking near standstill, decided at a trigger,
+    takes effect one step later. False: the trigger runs inside ``Controller.step``."""
+    worker_nice: int = 0
+    """Nice value of the planner's worker thread or process (the loop itself runs SCHED_FIFO
+    or at a negative nice where permitted; a positive value here starves the planner whenever
+    another process wants the CPU)."""
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "mode", ExecutionMode(self.mode))
+        except ValueError:
+            raise ValueError(f"execution mode {self.mode!r}: expected one of "
+                             f"{', '.join(m.value for m in ExecutionMode)}") from None
+        if self.worker not in WORKERS:
+            raise ValueError(f"planner worker {self.worker!r}: expected 'thread' or 'process'")
+
+    @property
+    def uses_worker(self) -> bool:
+        """Solves run on a worker (``overlapped``, ``deadline``)."""
+        return self.mode is not ExecutionMode.INLINE
+
+    @property
+    def deadline(self) -> bool:
+        """A plan not ready at its start is missed (real time); else plan timing is simulated."""
+        return self.mode is ExecutionMode.DEADLINE
+
+    @property
+    def in_planner_process(self) -> bool:
+        """Solves run in a planner process of their own."""
+        return self.uses_worker and self.worker == "process"
+
+    def describe(self) -> str:
+        return "synchronous" if not self.uses_worker else \
+            f"{self.mode.value} on a worker {self.worker}"
+
+
+# -- the worker: a thread or a process ---------------------------------------------------------
+def _planner_thread_init(nice: int) -> None:
+    """The planner's worker thread: normal scheduling (it inherits the loop's real-time policy
+    otherwise), so the 1 kHz loop always preempts a solve; a late plan is covered by the
+    previous one, a late command by nothing."""
+    from bus_tools.host.realtime import normal_priority
+    normal_priority(nice)
+
+
+_PROCESS_PLANNER: MotionPlanner | None = None
+"""In a planner process (and only there): its planner, built by ``_planner_process_init``."""
+
+
+def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettings) -> None:
+    """A planner process: normal scheduling, its own planner, built and warmed up once. It
+    dies with the ECU (which may be killed, or stop dead by fault injection) and leaves Ctrl-C
+    to the ECU, which shuts it down."""
+    global _PROCESS_PLANNER
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import ctypes
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the pool's own EOF handling remains
+        log.debug("no PR_SET_PDEATHSIG for the planner process", exc_info=True)
+    if os.getppid() == 1:  # the ECU died before prctl took effect
+        os._exit(1)
+    _planner_thread_init(nice)
+    _PROCESS_PLANNER = MotionPlanner(params, solver)
+    _PROCESS_PLANNER.warm_up()
+
+
+def _solve_in_process(start_s, start_state, kappa, emin, emax, previous):
+    return _PROCESS_PLANNER.solve(start_s, start_state, kappa, emin, emax, previous=previous)
+
+
+def _ready_in_process() -> bool:
+    return _PROCESS_PLANNER is not None
+
+
+# -- one solve -----------------------------------------------------------------------------------
+class Solve:
+    """A plan being solved, or solved: ``ready``, ``result`` (waits), ``when_done``."""
+
+    def __init__(self, plan: Plan | None = None,
+                 future: concurrent.futures.Future | None = None) -> None:
+        self._plan = plan
+        self._future = future
+
+    def ready(self) -> bool:
+        return self._future is None or self._future.done()
+
+    def result(self) -> Plan:
+        """The plan, waiting for the worker if it still solves."""
+        return self._plan if self._future is None else self._future.result()
+
+    def when_done(self, callback: Callable[[Plan], None]) -> None:
+        """Call ``callback`` with the plan once solved (a failed solve is only logged)."""
+        if self._future is None:
+            callback(self._plan)
+            return
+
+        def done(future: concurrent.futures.Future) -> None:
+            try:
+                plan = future.result()
+            except Exception:  # noqa: BLE001 - a failed late plan is only logged
+                log.exception("late plan failed")
+                return
+            callback(plan)
+
+        self._future.add_done_callback(done)
+
+
+class SolveExecution:
+    """Runs the planner's solves as ``ExecutionSettings`` says. The worker (if any) is started
+    here, before the loop's clock starts, and stopped by ``close``."""
+
+    def __init__(self, settings: ExecutionSettings, planner: MotionPlanner,
+                 params: PlannerParams, solver: SolverSettings) -> None:
+        self.settings = settings
+        self.planner = planner
+        self._executor: concurrent.futures.Executor | None = None
+        self._solve_fn = planner.solve
+        self._last_future: concurrent.futures.Future | None = None
+        if settings.in_planner_process:
+            import multiprocessing
+            # spawn, not fork: the node may run threads (the recorder's) that fork would copy
+            # in whatever state they are
+            self._executor = concurrent.futures.ProcessPoolExecutor(
+                1, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_planner_process_init,
+                initargs=(settings.worker_nice, params, solver))
+            self._solve_fn = _solve_in_process
+            # start it and wait for its planner now, not at the first trigger
+            if not self._executor.submit(_ready_in_process).result(
+                    timeout=PLANNER_PROCESS_START_TIMEOUT_S):
+                raise RuntimeError("the planner process did not build its planner")
+        elif settings.uses_worker:
+            self._executor = concurrent.futures.ThreadPoolExecutor(
+                1, thread_name_prefix="planner", initializer=_planner_thread_init,
+                initargs=(settings.worker_nice,))
+            self._executor.submit(lambda: None).result()  # the thread exists before the clock
+
+    @property
+    def has_worker(self) -> bool:
+        """A worker thread or process solves."""
+        return self._executor is not None
+
+    def busy(self) -> bool:
+        """The worker still solves the last plan handed to it (a late plan, with a deadline)."""
+        return self._last_future is not None and not self._last_future.done()
+
+    def solve(self, start_s: float, start_state: np.ndarray, kappa: np.ndarray,
+              emin: np.ndarray, emax: np.ndarray, previous: Plan | None) -> Solve:
+        """Solve (12) as the mode says: now, or handed to the worker."""
+        if self._executor is None:
+            return self.solve_inline(start_s, start_state, kappa, emin, emax, previous)
+        future = self._executor.submit(self._solve_fn, start_s, start_state, kappa, emin, emax,
+                                       previous)
+        self._last_future = future
+        return Solve(future=future)
+
+    def solve_inline(self, start_s: float, start_state: np.ndarray, kappa: np.ndarray,
+                     emin: np.ndarray, emax: np.ndarray, previous: Plan | None) -> Solve:
+        """Solve now, in the caller's thread, whatever the mode."""
+        return Solve(plan=self.planner.solve(start_s, start_state, kappa, emin, emax,
+                                             previous=previous))
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
