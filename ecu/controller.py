@@ -71,9 +71,8 @@ class ControllerSettings:
     paper's planner and follower with two changes (docs/controller.md): where braking alone stops
     the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
     deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
-    solving at the
-    trigger (not ``ExecutionSettings.deadline``), the first plan starts at detection from the measured state
-    instead of after 2 m of straight braking."""
+    plan timing is simulated (not ``ExecutionSettings.deadline``), the first plan starts at
+    detection from the measured state instead of after 2 m of straight braking."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the

@@ -96,7 +96,7 @@ class ExecutionSettings:
         return self.uses_worker and self.worker == "process"
 
     def describe(self) -> str:
-        return "synchronous" if not self.uses_worker else \
+        return "inline at the trigger" if not self.uses_worker else \
             f"{self.mode.value} on a worker {self.worker}"
 
 
