@@ -241,7 +241,7 @@ class Controller:
             plan.mu, plan.objective, budget_ms, missed, used))
 
     def _activate(self, s: float) -> None:
-        if self.schedule.pending is None:
+        if not self.schedule.due(s):
             return
         activation = self.schedule.activation(s, ready=self._solve.ready())
         if activation is None or activation.outcome is Outcome.WAIT:

@@ -175,6 +175,10 @@ class ReplanSchedule:
         self.pending = slot
         return slot
 
+    def due(self, s: float) -> bool:
+        """The car has reached the start of the pending plan: ``activation`` decides its fate."""
+        return self.pending is not None and s >= self.pending.start_s_m
+
     def activation(self, s: float, ready: bool) -> Activation | None:
         """What becomes of the pending plan at s (None: none pending, or the car before its
         start). ``ready``: its solve is done (ignored without a deadline, where the plan is

@@ -95,6 +95,7 @@ def test_with_a_deadline_a_plan_not_ready_keeps_the_previous_one_then_is_missed(
     schedule.detect(0.0)
     first = schedule.schedule(schedule.next_start(0.0).start_s_m, 0.0, 0, SPEED_MPS)
     assert schedule.activation(1.99, ready=False) is None  # before its start
+    assert not schedule.due(1.99) and schedule.due(2.0)
     taken = schedule.activation(2.0, ready=True)
     assert taken.outcome is Outcome.ON_TIME and taken.slot == first and taken.taken
     second = schedule.schedule(schedule.next_start(2.0).start_s_m, 2.0, 80 * STEP_NS,
