@@ -28,12 +28,14 @@ def test_the_wheel_works_outside_the_checkout(tmp_path):
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", str(venv)], timeout=300)
     python = venv / "bin" / "python"
-    # the dependencies come from pip's cache (or the index) like any user's install
-    _run([str(python), "-m", "pip", "install", "-q", str(wheel)], timeout=1200)
-    elsewhere = tmp_path / "elsewhere"
-    elsewhere.mkdir()
+    # nothing of the checkout on the path: with PYTHONPATH at the checkout, pip would take the
+    # moose_hil.egg-info that building the wheel leaves there for an installed moose-hil
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MOOSE_HIL_DBC")}
     env["RERUN_ANALYTICS"] = "0"
+    # the dependencies come from pip's cache (or the index) like any user's install
+    _run([str(python), "-m", "pip", "install", "-q", str(wheel)], env=env, timeout=1200)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
     moose = str(venv / "bin" / "moose-hil")
     where = _run([str(python), "-c", "import bus_tools.can.codec as c; print(c.DEFAULT_DBC_PATH)"],
                  cwd=elsewhere, env=env, timeout=120).stdout.strip()
