@@ -84,7 +84,7 @@ def run_closed_loop(scenario: Scenario, settings: ControllerSettings = Controlle
         out = controller.step(world.tick * world.tick_ns, sample.s, sample.e,
                               measurement_of(sample), dt_s)
         world.apply(out.steer_rate_radps, out.brake_torque_nm)
-        controller.after_output()  # a deferred trigger (ControllerSettings.defer_trigger)
+        controller.after_output()  # a deferred trigger (ExecutionSettings.defer_trigger)
         if keep_trace:
             plan_id = controller.active.plan_id if controller.active is not None else -1
             trace.append((sample.tick, sample.tick * dt_s, *vehicle_values(sample),
