@@ -23,18 +23,16 @@ Pure maths: time (the step) is an argument; no clock is read here.
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
-import shutil
-import subprocess
-import tempfile
 from dataclasses import dataclass
 from functools import cached_property
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
+
+from bus_tools.compiled import CACHE_ENV, NO_COMPILE_ENV  # noqa: F401 - the plant's names too
+from bus_tools.compiled import compiled_function as _compiled_function
+from bus_tools.compiled import in_place_evaluator
 
 from .params import VehicleParams
 
@@ -164,47 +162,12 @@ SUBSTEP_CHOICES = (1, 2, 4, 8, 16, 32)
 # Variants compiled to C (CasADi code generation + gcc, cached on disk): 5x faster than CasADi's
 # SX virtual machine. 32 sub-steps are only needed below about 0.5 m/s, after every run ends.
 COMPILED_SUBSTEPS = (1, 2, 4, 8, 16)
-CACHE_ENV = "MOOSE_HIL_CACHE"
-NO_COMPILE_ENV = "MOOSE_HIL_NO_COMPILE"
 
 
 def compiled_function(fn: ca.Function) -> ca.Function | None:
-    """``fn`` compiled to a shared library (cached by the hash of its C code), or None when
-    no C compiler works here (the caller keeps the interpreted function)."""
-    if os.environ.get(NO_COMPILE_ENV) == "1":
-        return None
-    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if compiler is None:
-        log.info("no C compiler: the plant runs on CasADi's virtual machine (slower)")
-        return None
-    generator = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
-    generator.add(fn)
-    source = generator.dump()
-    digest = hashlib.sha256(source.encode()).hexdigest()[:16]
-    cache = Path(os.environ.get(CACHE_ENV, Path.home() / ".cache" / "moose-hil")) / "plant"
-    library = cache / f"{fn.name()}-{digest}.so"
-    try:
-        if not library.exists():
-            _compile(compiler, fn.name(), source, cache, library)
-    except (OSError, RuntimeError) as exc:  # read-only cache, compiler failure
-        log.warning("compiling %s failed, keeping the interpreted function: %s", fn.name(), exc)
-        return None
-    return ca.external(fn.name(), str(library))
-
-
-def _compile(compiler: str, name: str, source: str, cache: Path, library: Path) -> None:
-    """Build the library in a temporary folder of the cache and move it into place."""
-    cache.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        c_file = Path(tmp) / f"{name}.c"
-        c_file.write_text(source)
-        built = Path(tmp) / "lib.so"
-        log.info("compiling %s (once per machine, cached in %s)", name, cache)
-        proc = subprocess.run([compiler, "-O1", "-shared", "-fPIC", "-o", str(built),
-                               str(c_file)], capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise RuntimeError(proc.stderr[-500:])
-        os.replace(built, library)  # atomic: a concurrent process sees all or nothing
+    """``fn`` compiled to a shared library in the plant's folder of the disk cache, or None
+    when no C compiler works here (``bus_tools.compiled``)."""
+    return _compiled_function(fn, "plant")
 
 
 @dataclass
@@ -295,14 +258,11 @@ class PlantModel:
             fn = self.tick_function(substeps)
             if self.compiled and substeps in COMPILED_SUBSTEPS:
                 fn = compiled_function(fn) or fn
-            buffer, evaluate = fn.buffer()
             io = self._io
-            for i, name in enumerate(("x", "u", "kappa", "dt", "friction")):
-                buffer.set_arg(i, memoryview(io[name]))
-            buffer.set_res(0, memoryview(io["x_next"]))
-            buffer.set_res(1, memoryview(io["y"]))
-            evs[substeps] = (buffer, evaluate)  # keep the buffer alive with its evaluator
-        return evs[substeps][1]
+            evs[substeps] = in_place_evaluator(  # (evaluate, its buffer, kept alive here)
+                fn, [io[name] for name in ("x", "u", "kappa", "dt", "friction")],
+                [io["x_next"], io["y"]])
+        return evs[substeps][0]
 
     def prepare(self) -> None:
         """Build every sub-step variant now: building one takes tens of milliseconds, which a
