@@ -17,6 +17,7 @@ to decide anything here (the node loop decides what a late plan means).
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import logging
 import math
@@ -26,6 +27,7 @@ import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -164,6 +166,28 @@ def _jit_directory():
             os.chdir(previous)
 
 
+def interpolate(x: float, xp: list[float], fp: list[float]) -> float:
+    """``np.interp(x, xp, fp)`` for one Python float ``x`` on increasing ``xp`` (lists of two
+    or more floats), with numpy's own arithmetic (numpy/_core/src/multiarray/compiled_base.c):
+    the same bits, without numpy's call overhead (~2 us)."""
+    if x != x:  # NaN
+        return x
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect.bisect_right(xp, x) - 1  # xp[j] <= x < xp[j + 1]
+    if j == len(xp) - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if value != value:  # nan in one direction: try the other
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if value != value and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
+
+
 def particle_rhs(params: PlannerParams, x, u, kappa):
     """d[e, sigma, w]/ds and dt/ds of the particle model (7)-(8); works on casadi and floats."""
     e, sigma, w = x[0], x[1], x[2]
@@ -217,19 +241,33 @@ class Plan:
     lam_x: np.ndarray | None = None
     lam_g: np.ndarray | None = None
 
-    @property
+    # A plan is not changed once made: what the 1 ms steps read of it (the reference, the
+    # monitor's lists) is made into Python floats once, on first use (functools.cached_property
+    # keeps it in the instance).
+    @cached_property
     def end_s_m(self) -> float:
         return float(self.s_nodes[-1])
 
+    @cached_property
+    def _reference_lists(self) -> tuple[list, list, list, list, float, float, int]:
+        """s at the nodes, sigma at the nodes, av and a_perp per interval, the node spacing,
+        the start and the last interval's index, as Python floats."""
+        s_nodes = np.asarray(self.s_nodes, dtype=float).tolist()
+        return (s_nodes, np.asarray(self.sigma, dtype=float).tolist(),
+                np.asarray(self.av, dtype=float).tolist(),
+                np.asarray(self.a_perp, dtype=float).tolist(), s_nodes[1] - s_nodes[0],
+                float(self.start_s_m), len(self.av) - 1)
+
     def interval_index(self, s_m: float) -> int:
-        ds = self.s_nodes[1] - self.s_nodes[0]
-        return int(min(max((s_m - self.start_s_m) // ds, 0), len(self.av) - 1))
+        _, _, _, _, ds, start, last = self._reference_lists
+        return int(min(max((s_m - start) // ds, 0), last))
 
     def reference_at(self, s_m: float) -> tuple[float, float, float]:
-        """(av, a_perp, sigma) at ``s_m``: inputs piecewise constant, sigma interpolated."""
-        i = self.interval_index(s_m)
-        sigma = float(np.interp(s_m, self.s_nodes, self.sigma))
-        return float(self.av[i]), float(self.a_perp[i]), sigma
+        """(av, a_perp, sigma) at ``s_m``: inputs piecewise constant, sigma interpolated (as
+        ``np.interp`` does it, to the bit, on Python floats)."""
+        s_nodes, sigma, av, a_perp, ds, start, last = self._reference_lists
+        i = int(min(max((s_m - start) // ds, 0), last))
+        return av[i], a_perp[i], interpolate(s_m, s_nodes, sigma)
 
     def _node_lists(self) -> tuple[list, list, list, list]:
         """e, sigma, w and the elapsed time (7) at the nodes as Python lists, made once: the

@@ -75,25 +75,37 @@ def violation_beyond_start(plan: Plan) -> float:
 def plan_departure(params: PlanMonitorParams, plan: Plan, s: float, e: float, sigma: float,
                    speed: float, elapsed_s: float) -> str | None:
     """Why the car is no longer on ``plan`` at ``s`` (None: it is). ``elapsed_s``: time since
-    the plan became active at its start."""
+    the plan became active at its start.
+
+    Runs every 1 ms step: the plan's e, sigma, w and time (7) at ``s`` are interpolated
+    between the same two nodes as ``Plan.state_at`` and ``Plan.elapsed_s_at`` do, found once."""
     if abs(sigma) > params.max_abs_sigma_rad:
         return f"sigma {math.degrees(sigma):.0f} deg outside the planner's bounds"
-    e_plan, sigma_plan, w_plan = plan.state_at(s)
+    e_nodes, sigma_nodes, w_nodes, times = plan._node_lists()
+    i, a = plan._between(s)
+    e_plan = e_nodes[i] + a * (e_nodes[i + 1] - e_nodes[i])
     if abs(e - e_plan) > params.lateral_tolerance_m:
         return f"e {e:.2f} m, the plan's {e_plan:.2f} m"
-    bounds = plan_bounds_at(plan, s)
-    if bounds is not None:
-        emin, emax = bounds
+    bounds = plan.bounds_lists()
+    if bounds is not None:  # plan_bounds_at
+        emin_nodes, emax_nodes = bounds
+        emin = min(emin_nodes[i], emin_nodes[i + 1])
+        emax = max(emax_nodes[i], emax_nodes[i + 1])
         outside = max(emin - e, e - emax)
         if outside > max(emin - e_plan, e_plan - emax, 0.0) + params.bound_tolerance_m:
             return f"e {e:.2f} m outside the drivable area [{emin:.2f}, {emax:.2f}] m"
+    sigma_plan = sigma_nodes[i] + a * (sigma_nodes[i + 1] - sigma_nodes[i])
     if abs(sigma - sigma_plan) > params.heading_tolerance_rad:
         return (f"sigma {math.degrees(sigma):.0f} deg, the plan's "
                 f"{math.degrees(sigma_plan):.0f} deg")
+    w_plan = w_nodes[i] + a * (w_nodes[i + 1] - w_nodes[i])
     v_plan = math.sqrt(max(w_plan, 0.0))
     if abs(speed - v_plan) > params.speed_tolerance_mps:
         return f"speed {speed:.1f} m/s, the plan's {v_plan:.1f} m/s"
-    lag = elapsed_s - plan.elapsed_s_at(min(max(s, plan.start_s_m), plan.end_s_m))
+    s_on_plan = min(max(s, plan.start_s_m), plan.end_s_m)
+    if s_on_plan != s:
+        i, a = plan._between(s_on_plan)
+    lag = elapsed_s - (times[i] + a * (times[i + 1] - times[i]))
     if lag > params.time_tolerance_s:
         return f"{lag:.2f} s behind the plan's schedule"
     return None

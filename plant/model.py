@@ -57,6 +57,7 @@ OUT = {name: i for i, name in enumerate(OUTPUT_NAMES)}
 N_STATES = len(STATE_NAMES)
 N_INPUTS = len(INPUT_NAMES)
 N_OUTPUTS = len(OUTPUT_NAMES)
+_VX = IDX["vx"]
 
 # Denominator guard for slips at very low wheel speed: the run ends near standstill (about
 # 1 m/s), this only keeps the expressions finite should a wheel's own speed approach zero.
@@ -247,7 +248,17 @@ class PlantModel:
                 "y": np.zeros(N_OUTPUTS)}
 
     @cached_property
+    def _io_arrays(self) -> tuple[np.ndarray, ...]:
+        io = self._io
+        return tuple(io[name] for name in ("x", "u", "kappa", "dt", "friction", "x_next", "y"))
+
+    @cached_property
     def _evaluators(self) -> dict[int, object]:
+        return {}
+
+    @cached_property
+    def _evaluate_by_substeps(self) -> dict[int, object]:
+        """The evaluate callables of ``_evaluators`` alone (one look-up a tick)."""
         return {}
 
     def _evaluator(self, substeps: int):
@@ -262,6 +273,7 @@ class PlantModel:
             evs[substeps] = in_place_evaluator(  # (evaluate, its buffer, kept alive here)
                 fn, [io[name] for name in ("x", "u", "kappa", "dt", "friction")],
                 [io["x_next"], io["y"]])
+            self._evaluate_by_substeps[substeps] = evs[substeps][0]
         return evs[substeps][0]
 
     def prepare(self) -> None:
@@ -274,14 +286,16 @@ class PlantModel:
              friction: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """One tick of ``dt_s`` seconds under the held input ``u``; returns new arrays.
         ``friction`` scales every tyre's peak friction (1.0: Table 2)."""
-        io = self._io
-        io["x"][:] = x
-        io["u"][:] = u
-        io["kappa"][0] = kappa
-        io["dt"][0] = dt_s
-        io["friction"][0] = friction
-        self._evaluator(self.substeps_for(float(x[IDX["vx"]]), dt_s))()
-        return io["x_next"].copy(), io["y"].copy()
+        x_in, u_in, kappa_in, dt_in, friction_in, x_next, y = self._io_arrays
+        x_in[:] = x
+        u_in[:] = u
+        kappa_in[0] = kappa
+        dt_in[0] = dt_s
+        friction_in[0] = friction
+        substeps = self.substeps_for(x_in.item(_VX), dt_s)
+        evaluate = self._evaluate_by_substeps.get(substeps) or self._evaluator(substeps)
+        evaluate()
+        return x_next.copy(), y.copy()
 
     def outputs(self, x: np.ndarray, u: np.ndarray, kappa: float, friction: float = 1.0
                 ) -> np.ndarray:

@@ -58,6 +58,8 @@ class ObstacleObservation:
 
 
 _VX_DOT, _VY_DOT = OUT["vx_dot"], OUT["vy_dot"]
+_S, _E, _VX, _VY = IDX["s"], IDX["e"], IDX["vx"], IDX["vy"]
+_new_sample = object.__new__
 
 
 class World:
@@ -90,7 +92,7 @@ class World:
 
     @property
     def speed_mps(self) -> float:
-        return math.hypot(self.x[IDX["vx"]], self.x[IDX["vy"]])
+        return math.hypot(self.x.item(_VX), self.x.item(_VY))
 
     def sample(self) -> VehicleSample:
         """The vehicle variables at the current tick (built once per tick: the node sends,
@@ -98,11 +100,15 @@ class World:
         if self._sample is not None and self._sample.tick == self.tick:
             return self._sample
         x, y = self.x.tolist(), self.y.tolist()  # Python floats in one call each
-        self._sample = VehicleSample(
+        # the frozen dataclass's __init__ sets each of its 13 fields through
+        # object.__setattr__ (2 us a tick): the same sample, its __dict__ filled at once
+        sample = _new_sample(VehicleSample)
+        sample.__dict__.update(
             tick=self.tick, s=x[0], e=x[1], dpsi=x[2], vx=x[3], vy=x[4], r=x[5], delta=x[6],
             vx_dot=y[_VX_DOT], vy_dot=y[_VY_DOT], omega=tuple(x[7:11]), alpha=tuple(x[11:15]),
             fz=tuple(y[0:4]))
-        return self._sample
+        self._sample = sample
+        return sample
 
     def observe_obstacle(self) -> ObstacleObservation | None:
         obstacle = self.scenario.obstacle
@@ -113,25 +119,32 @@ class World:
 
     def apply(self, steer_rate_radps: float, brake_torque_nm) -> None:
         """Set the held actuator command (zero-order hold until the next one)."""
-        self.u[0] = max(-MAX_STEER_RATE_RADPS, min(MAX_STEER_RATE_RADPS, steer_rate_radps))
-        for i in range(4):
-            self.u[1 + i] = max(-MAX_BRAKE_TORQUE_NM, min(0.0, float(brake_torque_nm[i])))
+        # max(low, min(high, v)) as conditional expressions (the same for every v, NaN and
+        # -0.0 included: min(high, v) is v only if v < high), a tenth of the calls' cost
+        steer = steer_rate_radps if steer_rate_radps < MAX_STEER_RATE_RADPS \
+            else MAX_STEER_RATE_RADPS
+        t_1, t_2, t_3, t_4 = (float(t) for t in brake_torque_nm[:4])
+        t_1, t_2, t_3, t_4 = (t_1 if t_1 < 0.0 else 0.0, t_2 if t_2 < 0.0 else 0.0,
+                              t_3 if t_3 < 0.0 else 0.0, t_4 if t_4 < 0.0 else 0.0)
+        low = -MAX_BRAKE_TORQUE_NM
+        self.u[:] = (steer if steer > -MAX_STEER_RATE_RADPS else -MAX_STEER_RATE_RADPS,
+                     t_1 if t_1 > low else low, t_2 if t_2 > low else low,
+                     t_3 if t_3 > low else low, t_4 if t_4 > low else low)
 
     def advance(self) -> None:
         """Integrate one tick under the held command and judge the new state."""
-        s = float(self.x[IDX["s"]])
+        s = self.x.item(_S)
         self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s,
                                          self.friction)
         self.tick += 1
         self._sample = None
-        if not math.isfinite(sum(self.x.tolist())):  # NaN and inf propagate through the sum
-            raise FloatingPointError(f"plant state became non-finite at tick {self.tick}: "
-                                     f"{self.x.tolist()}")
-        self.judge.observe(self.time_s, self.x[IDX["s"]], self.x[IDX["e"]], self.x[IDX["vx"]],
-                           self.x[IDX["vy"]])
+        x = self.x.tolist()  # Python floats: the judge's arithmetic is cheaper on them
+        if not math.isfinite(sum(x)):  # NaN and inf propagate through the sum
+            raise FloatingPointError(f"plant state became non-finite at tick {self.tick}: {x}")
+        self.judge.observe(self.time_s, x[_S], x[_E], x[_VX], x[_VY])
 
     def finished(self, until_s_m: float | None = None) -> bool:
-        s = float(self.x[IDX["s"]])
+        s = self.x.item(_S)
         if until_s_m is not None and s >= until_s_m:
             self.end_reason = f"until_s {until_s_m} m reached"
         elif s >= self.scenario.end_s_m:
