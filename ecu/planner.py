@@ -269,42 +269,50 @@ class Plan:
         i = int(min(max((s_m - start) // ds, 0), last))
         return av[i], a_perp[i], interpolate(s_m, s_nodes, sigma)
 
-    def _node_lists(self) -> tuple[list, list, list, list]:
+    @cached_property
+    def _node_values(self) -> tuple[list, list, list, list]:
         """e, sigma, w and the elapsed time (7) at the nodes as Python lists, made once: the
         plan monitor reads them every 1 ms step. The time is dt/ds of (7) integrated like
         (12b), forward Euler over the nodes."""
-        lists = self.__dict__.get("_node_lists_cache")
-        if lists is None:
-            kappa = np.zeros(len(self.s_nodes)) if self.kappa is None else self.kappa
-            f = 1.0 - kappa * self.e
-            v = np.sqrt(np.maximum(self.w, 1e-6))
-            dt = np.diff(self.s_nodes) * f[:-1] / (v[:-1] * np.cos(self.sigma[:-1]))
-            times = np.concatenate(([0.0], np.cumsum(dt)))
-            lists = (self.e.tolist(), self.sigma.tolist(), self.w.tolist(), times.tolist())
-            self.__dict__["_node_lists_cache"] = lists
-            self.__dict__["_grid"] = (float(self.s_nodes[1] - self.s_nodes[0]),
-                                      len(self.s_nodes))
-        return lists
+        kappa = np.zeros(len(self.s_nodes)) if self.kappa is None else self.kappa
+        f = 1.0 - kappa * self.e
+        v = np.sqrt(np.maximum(self.w, 1e-6))
+        dt = np.diff(self.s_nodes) * f[:-1] / (v[:-1] * np.cos(self.sigma[:-1]))
+        times = np.concatenate(([0.0], np.cumsum(dt)))
+        return self.e.tolist(), self.sigma.tolist(), self.w.tolist(), times.tolist()
+
+    def _node_lists(self) -> tuple[list, list, list, list]:
+        return self._node_values
+
+    @cached_property
+    def _grid(self) -> tuple[float, float, float, int]:
+        """The start, the node spacing, the last node's index (as a float) and the last
+        interval's index."""
+        n = len(self.s_nodes)
+        return float(self.start_s_m), float(self.s_nodes[1] - self.s_nodes[0]), n - 1.0, n - 2
 
     def _between(self, s_m: float) -> tuple[int, float]:
-        """The node interval holding ``s_m`` (clamped to the plan) and the fraction into it."""
-        if "_grid" not in self.__dict__:
-            self._node_lists()
-        ds, n = self.__dict__["_grid"]
-        x = min(max((s_m - self.start_s_m) / ds, 0.0), n - 1.0)
-        i = min(int(x), n - 2)
+        """The node interval holding ``s_m`` (clamped to the plan) and the fraction into it:
+        x = min(max((s - start) / ds, 0), N), written as conditional expressions (the same
+        values, -0.0 and NaN included, without two calls)."""
+        start, ds, last_node, last_interval = self._grid
+        x = (s_m - start) / ds
+        x = 0.0 if x < 0.0 else x
+        x = last_node if last_node < x else x
+        i = int(x)
+        i = last_interval if last_interval < i else i
         return i, x - i
+
+    @cached_property
+    def _bounds_values(self) -> tuple[list, list] | None:
+        if self.emin is None or self.emax is None:
+            return None
+        return (np.asarray(self.emin, dtype=float).tolist(),
+                np.asarray(self.emax, dtype=float).tolist())
 
     def bounds_lists(self) -> tuple[list, list] | None:
         """emin and emax at the nodes as Python lists (None: a braking plan has none)."""
-        if self.emin is None or self.emax is None:
-            return None
-        lists = self.__dict__.get("_bounds_cache")
-        if lists is None:
-            lists = (np.asarray(self.emin, dtype=float).tolist(),
-                     np.asarray(self.emax, dtype=float).tolist())
-            self.__dict__["_bounds_cache"] = lists
-        return lists
+        return self._bounds_values
 
     def state_at(self, s_m: float) -> tuple[float, float, float]:
         """(e, sigma, w) of the plan at ``s_m``, interpolated between the nodes."""

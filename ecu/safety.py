@@ -81,12 +81,12 @@ def plan_departure(params: PlanMonitorParams, plan: Plan, s: float, e: float, si
     between the same two nodes as ``Plan.state_at`` and ``Plan.elapsed_s_at`` do, found once."""
     if abs(sigma) > params.max_abs_sigma_rad:
         return f"sigma {math.degrees(sigma):.0f} deg outside the planner's bounds"
-    e_nodes, sigma_nodes, w_nodes, times = plan._node_lists()
+    e_nodes, sigma_nodes, w_nodes, times = plan._node_values
     i, a = plan._between(s)
     e_plan = e_nodes[i] + a * (e_nodes[i + 1] - e_nodes[i])
     if abs(e - e_plan) > params.lateral_tolerance_m:
         return f"e {e:.2f} m, the plan's {e_plan:.2f} m"
-    bounds = plan.bounds_lists()
+    bounds = plan._bounds_values
     if bounds is not None:  # plan_bounds_at
         emin_nodes, emax_nodes = bounds
         emin = min(emin_nodes[i], emin_nodes[i + 1])

@@ -1,0 +1,131 @@
+"""The 1 ms step's look-ups, rewritten on Python floats for speed, against what they replace
+(numpy's interp, the min/max forms): the same bits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ecu.planner import Plan, PlannerParams, braking_plan, interpolate
+from ecu.safety import PlanMonitorParams, plan_bounds_at, plan_departure
+from plant.scenario import BUILTIN_SCENARIOS
+from plant.world import MAX_BRAKE_TORQUE_NM, MAX_STEER_RATE_RADPS, World
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+
+
+def random_plan(seed: int, start_s_m: float) -> Plan:
+    """A plan on the planner's node grid with random states, inputs and bounds."""
+    rng = np.random.default_rng(seed)
+    params = PlannerParams()
+    plan = braking_plan(start_s_m, 20.0, params, plan_id=3, status="Solve_Succeeded")
+    n = params.n_intervals
+    plan.e = rng.normal(0.0, 1.0, n + 1)
+    plan.sigma = rng.normal(0.0, 0.2, n + 1)
+    plan.w = rng.uniform(1.0, 600.0, n + 1)
+    plan.av = rng.uniform(-10.0, 0.0, n)
+    plan.a_perp = rng.normal(0.0, 5.0, n)
+    plan.kappa = np.full(n + 1, rng.choice([0.0, 0.01, -0.01]))
+    plan.emin = rng.uniform(-2.5, -1.0, n + 1)
+    plan.emax = rng.uniform(1.0, 2.5, n + 1)
+    return plan
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), start=st.floats(0.0, 300.0),
+       offsets=st.lists(st.floats(-3.0, 33.0), min_size=1, max_size=20),
+       node_hits=st.lists(st.integers(0, 50), max_size=5))
+def test_interpolate_is_np_interp_to_the_bit(seed, start, offsets, node_hits):
+    rng = np.random.default_rng(seed)
+    xp = start + 0.6 * np.arange(51)
+    fp = rng.normal(0.0, 1.0, 51)
+    for x in [start + o for o in offsets] + [float(xp[j]) for j in node_hits]:
+        assert interpolate(x, xp.tolist(), fp.tolist()).hex() == float(np.interp(x, xp, fp)).hex()
+    assert math.isnan(interpolate(math.nan, xp.tolist(), fp.tolist()))
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), start=st.floats(0.0, 300.0),
+       offsets=st.lists(st.floats(-3.0, 33.0), min_size=1, max_size=20))
+def test_the_plans_reference_and_monitor_are_the_numpy_forms(seed, start, offsets):
+    """reference_at as it was (numpy's floor division and interp), state_at, elapsed_s_at and
+    plan_bounds_at from min/max, and the monitor composed of them: the same bits."""
+    plan = random_plan(seed, start)
+    monitor = PlanMonitorParams()
+    ds = plan.s_nodes[1] - plan.s_nodes[0]
+    n = len(plan.s_nodes)
+    for s in [start + o for o in offsets] + plan.s_nodes.tolist():
+        i = int(min(max((s - plan.start_s_m) // ds, 0), len(plan.av) - 1))
+        expected = (float(plan.av[i]), float(plan.a_perp[i]),
+                    float(np.interp(s, plan.s_nodes, plan.sigma)))
+        assert [v.hex() for v in plan.reference_at(s)] == [v.hex() for v in expected]
+        x = min(max((s - plan.start_s_m) / float(ds), 0.0), n - 1.0)
+        j = min(int(x), n - 2)
+        assert plan._between(s) == (j, x - j)
+        e, sigma, w = plan.state_at(s)
+        emin, emax = plan_bounds_at(plan, s)
+        assert (emin, emax) == (min(plan.emin[j], plan.emin[j + 1]),
+                                max(plan.emax[j], plan.emax[j + 1]))
+        for de, dsigma, dv, elapsed in [(0.0, 0.0, 0.0, 0.0), (0.3, -0.2, 2.0, 0.1),
+                                        (-0.6, 0.0, 0.0, 0.0), (0.0, 0.7, 0.0, 0.0),
+                                        (0.0, 0.0, 7.0, 0.0), (0.0, 0.0, 0.0, 9.0),
+                                        (0.0, 1.6, 0.0, 0.0), (-1.9, 0.0, 0.0, 0.0)]:
+            speed = math.sqrt(max(w, 0.0)) + dv
+            args = (s, e + de, sigma + dsigma, speed, elapsed)
+            assert plan_departure(monitor, plan, *args) == _departure_as_it_was(monitor, plan,
+                                                                               *args)
+
+
+def _departure_as_it_was(params, plan, s, e, sigma, speed, elapsed_s):
+    """ecu.safety.plan_departure before it found the node interval once."""
+    if abs(sigma) > params.max_abs_sigma_rad:
+        return f"sigma {math.degrees(sigma):.0f} deg outside the planner's bounds"
+    e_plan, sigma_plan, w_plan = plan.state_at(s)
+    if abs(e - e_plan) > params.lateral_tolerance_m:
+        return f"e {e:.2f} m, the plan's {e_plan:.2f} m"
+    bounds = plan_bounds_at(plan, s)
+    if bounds is not None:
+        emin, emax = bounds
+        outside = max(emin - e, e - emax)
+        if outside > max(emin - e_plan, e_plan - emax, 0.0) + params.bound_tolerance_m:
+            return f"e {e:.2f} m outside the drivable area [{emin:.2f}, {emax:.2f}] m"
+    if abs(sigma - sigma_plan) > params.heading_tolerance_rad:
+        return (f"sigma {math.degrees(sigma):.0f} deg, the plan's "
+                f"{math.degrees(sigma_plan):.0f} deg")
+    v_plan = math.sqrt(max(w_plan, 0.0))
+    if abs(speed - v_plan) > params.speed_tolerance_mps:
+        return f"speed {speed:.1f} m/s, the plan's {v_plan:.1f} m/s"
+    lag = elapsed_s - plan.elapsed_s_at(min(max(s, plan.start_s_m), plan.end_s_m))
+    if lag > params.time_tolerance_s:
+        return f"{lag:.2f} s behind the plan's schedule"
+    return None
+
+
+EDGES = [-1e9, -MAX_BRAKE_TORQUE_NM - 1e-9, -MAX_BRAKE_TORQUE_NM, -5999.9, -1.0, -0.0, 0.0,
+         1e-300, 5.0, MAX_STEER_RATE_RADPS - 1e-9, MAX_STEER_RATE_RADPS, 10.5,
+         -MAX_STEER_RATE_RADPS, -10.5, math.nan, math.inf, -math.inf, np.float64(-3.0)]
+
+
+def test_the_actuator_clamps_are_max_min_to_the_bit():
+    world = World(BUILTIN_SCENARIOS["straight"])
+    for steer in EDGES:
+        for torque in EDGES:
+            torques = (torque, 0.0, -torque, np.float64(torque))
+            world.apply(steer, torques)
+            expected = [max(-MAX_STEER_RATE_RADPS, min(MAX_STEER_RATE_RADPS, steer))] + [
+                max(-MAX_BRAKE_TORQUE_NM, min(0.0, float(t))) for t in torques]
+            assert [v.hex() for v in world.u.tolist()] == [float(v).hex() for v in expected]
+
+
+@given(x=st.lists(finite, min_size=15, max_size=15))
+def test_the_sample_is_the_dataclass_built_as_usual(x):
+    world = World(BUILTIN_SCENARIOS["straight"])
+    world.x = np.array(x)
+    world._sample = None
+    sample = world.sample()
+    rebuilt = type(sample)(**{name: getattr(sample, name) for name in sample.__dict__})
+    assert sample == rebuilt and hash(sample) == hash(rebuilt)
+    assert sample.s == x[0] and sample.alpha == tuple(x[11:15])
