@@ -157,7 +157,7 @@ def bench_planner(backend: str, repetitions: int) -> dict:
 
 
 def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
-    from ecu.follower import FollowerParams, FollowerState, Measurement, follower_step
+    from ecu.follower import FollowerParams, FollowerState, Measurement, follower_step, prepare
     from plant.model import PlantModel
     from plant.scenario import BUILTIN_SCENARIOS
     from plant.world import World
@@ -168,6 +168,7 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
     n = len(cols["tick"])
     # follower: replay the samples with their references
     params = FollowerParams()
+    prepare(params)  # its compiled function, built now (else the first steps run on floats)
     follower_times = []
     cols = {k: v.tolist() for k, v in cols.items()}  # Python floats, as the ECU decodes them
     samples = []

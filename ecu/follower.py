@@ -10,11 +10,14 @@ them as one CasADi SX function of the sample, the reference and the state. By de
 (``FollowerParams.compiled``) the step evaluates that function compiled to C (cached on disk,
 ``bus_tools.compiled``; CasADi's virtual machine where no compiler works or
 $MOOSE_HIL_NO_COMPILE=1) in place on this module's memory: the same results to the bit as the
-Python floats (a test), about 3 us a step instead of 18.
+Python floats (a test), about 3 us a step instead of 18. The function is built once per process
+and parameters, by ``prepare`` or, at the first step, on a thread of its own while the steps
+run on Python floats: no step waits for it (a real-time loop must not stall 20 ms).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import logging
 import math
 import struct
@@ -378,7 +381,8 @@ class CompiledFollower:
 
 
 _FUNCTIONS: OrderedDict = OrderedDict()
-"""Compiled (or interpreted) follower functions by their parameters, the latest few."""
+"""The follower's functions (compiled, or interpreted without a compiler) by their parameters,
+the latest few, as futures: a function is built on a thread of its own."""
 _FUNCTIONS_KEPT = 8
 _FUNCTIONS_LOCK = threading.Lock()
 _THREAD = threading.local()
@@ -386,22 +390,42 @@ _THREAD = threading.local()
 of one evaluation at a time), and the evaluators built so far."""
 
 
-def _function_for(params: FollowerParams):
+def _build_function(params: FollowerParams, future: concurrent.futures.Future,
+                    background: bool) -> None:
+    if background:  # never at the real-time priority of the loop that started it
+        from bus_tools.realtime import normal_priority
+        normal_priority(0)
+    try:
+        from bus_tools.compiled import compiled_function
+        symbolic = follower_function(params)
+        future.set_result(compiled_function(symbolic, "ecu") or symbolic)
+    except BaseException as exc:  # the step that waits for it raises it
+        future.set_exception(exc)
+
+
+def _function_for(params: FollowerParams, wait: bool):
+    """The function for ``params``; without ``wait``, None while it is being built (its build
+    starts on a thread of its own at the first request)."""
     with _FUNCTIONS_LOCK:
-        fn = _FUNCTIONS.get(params)
-        if fn is None:
-            from bus_tools.compiled import compiled_function
-            symbolic = follower_function(params)
-            fn = compiled_function(symbolic, "ecu") or symbolic
-            _FUNCTIONS[params] = fn
+        future = _FUNCTIONS.get(params)
+        start = future is None
+        if start:
+            future = _FUNCTIONS[params] = concurrent.futures.Future()
             while len(_FUNCTIONS) > _FUNCTIONS_KEPT:
                 _FUNCTIONS.popitem(last=False)
         else:
             _FUNCTIONS.move_to_end(params)
-        return fn
+    if start and wait:
+        _build_function(params, future, background=False)
+    elif start:
+        log.info("building the follower's compiled function on a thread; until it is ready "
+                 "the steps run on Python floats (the same results)")
+        threading.Thread(target=_build_function, args=(params, future, True),
+                         name="follower-build", daemon=True).start()
+    return future.result() if wait or future.done() else None
 
 
-def _compiled_follower(params: FollowerParams) -> CompiledFollower:
+def _compiled_follower(params: FollowerParams, wait: bool = False) -> CompiledFollower | None:
     last = getattr(_THREAD, "last", None)
     if last is not None and last[0] is params:
         return last[1]
@@ -410,7 +434,10 @@ def _compiled_follower(params: FollowerParams) -> CompiledFollower:
         evaluators = _THREAD.evaluators = OrderedDict()
     follower = evaluators.get(params)
     if follower is None:
-        follower = evaluators[params] = CompiledFollower(_function_for(params))
+        function = _function_for(params, wait)
+        if function is None:
+            return None
+        follower = evaluators[params] = CompiledFollower(function)
         while len(evaluators) > _FUNCTIONS_KEPT:
             evaluators.popitem(last=False)
     _THREAD.last = (params, follower)
@@ -418,18 +445,21 @@ def _compiled_follower(params: FollowerParams) -> CompiledFollower:
 
 
 def prepare(params: FollowerParams = FollowerParams()) -> None:
-    """Build (compile, or load from the disk cache) the follower's function for ``params`` in
-    this thread now: the first step would otherwise spend tens of milliseconds on it."""
+    """Build (compile, or load from the disk cache) the follower's function for ``params`` now,
+    in this thread (about 20 ms from the disk cache, 0.3 s to compile). Without it the first
+    step starts the build on a thread of its own, and the steps run on Python floats until the
+    function is ready: the same results, no step waits for it."""
     if params.compiled:
-        _compiled_follower(params)
+        _compiled_follower(params, wait=True)
 
 
 def follower_step(params: FollowerParams, state: FollowerState, meas: Measurement,
                   av: float, a_perp: float, sigma: float, dt_s: float) -> FollowerOutput:
     """One sample of the follower, (20)-(38); updates ``state`` in place and returns the
-    command. ``params.compiled``: the equations' compiled function, else Python floats."""
-    if params.compiled:
-        follower = _compiled_follower(params)
+    command. ``params.compiled``: the equations' compiled function (once it is built, see
+    ``prepare``), else Python floats."""
+    follower = _compiled_follower(params) if params.compiled else None
+    if follower is not None:
         alpha, fz, torque, des_front = meas.alpha, meas.fz, state.brake_torque_nm, \
             state.alpha_des_front
         _PACK_INPUTS(follower.inputs, 0, meas.dpsi, meas.vx, meas.vy, meas.r, meas.delta,

@@ -14,10 +14,12 @@ from hypothesis import strategies as st
 
 from bus_tools.compiled import NO_COMPILE_ENV, compiled_function
 from ecu.follower import (INPUT_NAMES, OUTPUT_NAMES, CompiledFollower, FollowerParams,
-                          FollowerState, Measurement, follower_function, follower_step)
+                          FollowerState, Measurement, _compiled_follower, follower_function,
+                          follower_step, prepare)
 
 COMPILED = FollowerParams()
 PYTHON = FollowerParams(compiled=False)
+prepare(COMPILED)  # built now: the steps below run compiled from the first
 
 
 def bits(values) -> list[str]:
@@ -89,6 +91,30 @@ def test_the_interpreted_function_equals_the_compiled_one(meas, reference):
         output_bits(compiled)
 
 
+def test_an_unprepared_follower_runs_on_python_floats_until_its_function_is_built():
+    """The first step of parameters not prepared starts the build on a thread and does not
+    wait for it; the steps meanwhile and after give what the Python floats give."""
+    import time
+    params = dataclasses.replace(COMPILED, k_steer=COMPILED.k_steer + 1.0)
+    meas = Measurement(dpsi=0.02, vx=22.0, vy=0.4, r=0.2, delta=0.03, vx_dot=-8.0,
+                       vy_dot=2.0, alpha=(0.02, 0.03, 0.01, 0.01),
+                       fz=(6500.0, 6000.0, 3500.0, 3000.0))
+    state = FollowerState()
+    python_state = FollowerState()
+    python_params = dataclasses.replace(params, compiled=False)
+    assert _compiled_follower(params) is None  # being built
+    deadline = time.monotonic() + 60.0
+    steps = 0
+    while _compiled_follower(params) is None or steps < 3:
+        out = follower_step(params, state, meas, -7.0, 4.0, 0.05, 1e-3)
+        expected = follower_step(python_params, python_state, meas, -7.0, 4.0, 0.05, 1e-3)
+        assert output_bits(out) == output_bits(expected)
+        steps += 1
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    assert _compiled_follower(params) is not None
+
+
 def test_no_compile_switch_keeps_the_interpreted_function(monkeypatch):
     monkeypatch.setenv(NO_COMPILE_ENV, "1")
     assert compiled_function(follower_function(COMPILED), "ecu") is None
@@ -99,6 +125,8 @@ def test_other_parameters_get_their_own_function():
     default's: each set of parameters compiles its own equations."""
     wet = dataclasses.replace(COMPILED, mux=tuple(0.5 * m for m in COMPILED.mux),
                               muy=tuple(0.5 * m for m in COMPILED.muy))
+    prepare(wet)
+    assert _compiled_follower(wet) is not _compiled_follower(COMPILED)
     meas = Measurement(dpsi=0.0, vx=25.0, vy=0.0, r=0.0, delta=0.0, vx_dot=-5.0, vy_dot=0.0,
                        alpha=(0.0, 0.0, 0.0, 0.0), fz=(7000.0, 7000.0, 3300.0, 3300.0))
     dry_out = follower_step(COMPILED, FollowerState(), meas, -10.0, 0.0, 0.0, 1e-3)

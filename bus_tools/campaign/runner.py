@@ -64,11 +64,14 @@ def _plant_model():
 
 def dask_setup(worker=None) -> None:
     """Dask's preload hook (``LocalCluster(preload=[this module])``, ``dask worker --preload
-    bus_tools.campaign.runner``): a new worker imports the models and builds the plant model and
-    the paper's planner before it takes its first run, so that runs measure runs."""
+    bus_tools.campaign.runner``): a new worker imports the models and builds the plant model,
+    the paper's planner and its follower before it takes its first run, so that runs measure
+    runs."""
     from ecu.controller import ControllerSettings
+    from ecu.follower import prepare
     _plant_model().prepare()
     _planner(ControllerSettings())
+    prepare(ControllerSettings().follower)
 
 
 def _settings(case: Case):
