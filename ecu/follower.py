@@ -418,7 +418,7 @@ def _function_for(params: FollowerParams, wait: bool):
     if start and wait:
         _build_function(params, future, background=False)
     elif start:
-        log.info("building the follower's compiled function on a thread; until it is ready "
+        log.debug("building the follower's compiled function on a thread; until it is ready "
                  "the steps run on Python floats (the same results)")
         threading.Thread(target=_build_function, args=(params, future, True),
                          name="follower-build", daemon=True).start()
