@@ -26,7 +26,6 @@ import math
 import os
 import time
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import numpy as np
 
@@ -40,7 +39,7 @@ from .bus_contract import EcuSignals
 from .constraints import ObstacleKnowledge, RoadKnowledge
 from .controller import Controller, ControllerSettings
 from .execution import ExecutionMode, ExecutionSettings
-from .follower import Measurement
+from .follower import Measurement, prepare as prepare_follower
 from .planner import MotionPlanner
 
 log = logging.getLogger(__name__)
@@ -127,6 +126,8 @@ class EcuNode:
         self.planner = planner or MotionPlanner(settings.controller.planner,
                                                 settings.controller.solver)
         self.planner.warm_up()
+        # the follower's compiled function now, not on a thread during the first ticks
+        prepare_follower(settings.controller.follower)
         self.planner_backend = self.planner.settings.backend
         """The NLP back end that plans (real time may switch it: ``realtime_backend``)."""
         self.controller: Controller | None = None

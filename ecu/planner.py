@@ -17,11 +17,13 @@ to decide anything here (the node loop decides what a late plan means).
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import os
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -125,6 +127,28 @@ class SolverSettings:
     fatrop about 40 %."""
 
 
+def interpolate(x: float, xp: list[float], fp: list[float]) -> float:
+    """``np.interp(x, xp, fp)`` for one Python float ``x`` on increasing ``xp`` (lists of two
+    or more floats), with numpy's own arithmetic (numpy/_core/src/multiarray/compiled_base.c):
+    the same bits, without numpy's call overhead (~2 us)."""
+    if x != x:  # NaN
+        return x
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect.bisect_right(xp, x) - 1  # xp[j] <= x < xp[j + 1]
+    if j == len(xp) - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if value != value:  # nan in one direction: try the other
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if value != value and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
+
+
 def particle_rhs(params: PlannerParams, x, u, kappa):
     """d[e, sigma, w]/ds and dt/ds of the particle model (7)-(8); works on casadi and floats."""
     e, sigma, w = x[0], x[1], x[2]
@@ -178,56 +202,78 @@ class Plan:
     lam_x: np.ndarray | None = None
     lam_g: np.ndarray | None = None
 
-    @property
+    # A plan is not changed once made: what the 1 ms steps read of it (the reference, the
+    # monitor's lists) is made into Python floats once, on first use (functools.cached_property
+    # keeps it in the instance).
+    @cached_property
     def end_s_m(self) -> float:
         return float(self.s_nodes[-1])
 
+    @cached_property
+    def _reference_lists(self) -> tuple[list, list, list, list, float, float, int]:
+        """s at the nodes, sigma at the nodes, av and a_perp per interval, the node spacing,
+        the start and the last interval's index, as Python floats."""
+        s_nodes = np.asarray(self.s_nodes, dtype=float).tolist()
+        return (s_nodes, np.asarray(self.sigma, dtype=float).tolist(),
+                np.asarray(self.av, dtype=float).tolist(),
+                np.asarray(self.a_perp, dtype=float).tolist(), s_nodes[1] - s_nodes[0],
+                float(self.start_s_m), len(self.av) - 1)
+
     def interval_index(self, s_m: float) -> int:
-        ds = self.s_nodes[1] - self.s_nodes[0]
-        return int(min(max((s_m - self.start_s_m) // ds, 0), len(self.av) - 1))
+        _, _, _, _, ds, start, last = self._reference_lists
+        return int(min(max((s_m - start) // ds, 0), last))
 
     def reference_at(self, s_m: float) -> tuple[float, float, float]:
-        """(av, a_perp, sigma) at ``s_m``: inputs piecewise constant, sigma interpolated."""
-        i = self.interval_index(s_m)
-        sigma = float(np.interp(s_m, self.s_nodes, self.sigma))
-        return float(self.av[i]), float(self.a_perp[i]), sigma
+        """(av, a_perp, sigma) at ``s_m``: inputs piecewise constant, sigma interpolated (as
+        ``np.interp`` does it, to the bit, on Python floats)."""
+        s_nodes, sigma, av, a_perp, ds, start, last = self._reference_lists
+        i = int(min(max((s_m - start) // ds, 0), last))
+        return av[i], a_perp[i], interpolate(s_m, s_nodes, sigma)
 
-    def _node_lists(self) -> tuple[list, list, list, list]:
+    @cached_property
+    def _node_values(self) -> tuple[list, list, list, list]:
         """e, sigma, w and the elapsed time (7) at the nodes as Python lists, made once: the
         plan monitor reads them every 1 ms step. The time is dt/ds of (7) integrated like
         (12b), forward Euler over the nodes."""
-        lists = self.__dict__.get("_node_lists_cache")
-        if lists is None:
-            kappa = np.zeros(len(self.s_nodes)) if self.kappa is None else self.kappa
-            f = 1.0 - kappa * self.e
-            v = np.sqrt(np.maximum(self.w, 1e-6))
-            dt = np.diff(self.s_nodes) * f[:-1] / (v[:-1] * np.cos(self.sigma[:-1]))
-            times = np.concatenate(([0.0], np.cumsum(dt)))
-            lists = (self.e.tolist(), self.sigma.tolist(), self.w.tolist(), times.tolist())
-            self.__dict__["_node_lists_cache"] = lists
-            self.__dict__["_grid"] = (float(self.s_nodes[1] - self.s_nodes[0]),
-                                      len(self.s_nodes))
-        return lists
+        kappa = np.zeros(len(self.s_nodes)) if self.kappa is None else self.kappa
+        f = 1.0 - kappa * self.e
+        v = np.sqrt(np.maximum(self.w, 1e-6))
+        dt = np.diff(self.s_nodes) * f[:-1] / (v[:-1] * np.cos(self.sigma[:-1]))
+        times = np.concatenate(([0.0], np.cumsum(dt)))
+        return self.e.tolist(), self.sigma.tolist(), self.w.tolist(), times.tolist()
+
+    def _node_lists(self) -> tuple[list, list, list, list]:
+        return self._node_values
+
+    @cached_property
+    def _grid(self) -> tuple[float, float, float, int]:
+        """The start, the node spacing, the last node's index (as a float) and the last
+        interval's index."""
+        n = len(self.s_nodes)
+        return float(self.start_s_m), float(self.s_nodes[1] - self.s_nodes[0]), n - 1.0, n - 2
 
     def _between(self, s_m: float) -> tuple[int, float]:
-        """The node interval holding ``s_m`` (clamped to the plan) and the fraction into it."""
-        if "_grid" not in self.__dict__:
-            self._node_lists()
-        ds, n = self.__dict__["_grid"]
-        x = min(max((s_m - self.start_s_m) / ds, 0.0), n - 1.0)
-        i = min(int(x), n - 2)
+        """The node interval holding ``s_m`` (clamped to the plan) and the fraction into it:
+        x = min(max((s - start) / ds, 0), N), written as conditional expressions (the same
+        values, -0.0 and NaN included, without two calls)."""
+        start, ds, last_node, last_interval = self._grid
+        x = (s_m - start) / ds
+        x = 0.0 if x < 0.0 else x
+        x = last_node if last_node < x else x
+        i = int(x)
+        i = last_interval if last_interval < i else i
         return i, x - i
+
+    @cached_property
+    def _bounds_values(self) -> tuple[list, list] | None:
+        if self.emin is None or self.emax is None:
+            return None
+        return (np.asarray(self.emin, dtype=float).tolist(),
+                np.asarray(self.emax, dtype=float).tolist())
 
     def bounds_lists(self) -> tuple[list, list] | None:
         """emin and emax at the nodes as Python lists (None: a braking plan has none)."""
-        if self.emin is None or self.emax is None:
-            return None
-        lists = self.__dict__.get("_bounds_cache")
-        if lists is None:
-            lists = (np.asarray(self.emin, dtype=float).tolist(),
-                     np.asarray(self.emax, dtype=float).tolist())
-            self.__dict__["_bounds_cache"] = lists
-        return lists
+        return self._bounds_values
 
     def state_at(self, s_m: float) -> tuple[float, float, float]:
         """(e, sigma, w) of the plan at ``s_m``, interpolated between the nodes."""

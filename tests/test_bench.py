@@ -19,8 +19,12 @@ CONTRACT = {
                 "iterations_median"),
     "follower": ("step_us_median", "step_us_p99"),
     "plant": ("tick_us_median", "tick_us_p99"),
-    "loop": ("realtime_factor_lockstep", "latency_us_p50", "latency_us_p99", "late_commands",
-             "ticks", "realtime_factor_in_process"),
+    "loop": ("realtime_factor_lockstep", "realtime_factor_lockstep_worst", "latency_us_p50",
+             "latency_us_p99", "latency_us_p99_worst", "late_commands", "late_fraction",
+             "late_fraction_worst", "ticks", "realtime_factor_in_process",
+             "realtime_factor_in_process_worst"),
+    "in_process": ("backend", "realtime_factor", "realtime_factor_worst", "baseline_backend",
+                   "baseline_realtime_factor", "ratio_vs_baseline", "tick_us_without_solves"),
     "sweep": ("runs", "workers", "runs_per_s_sequential", "runs_per_s_sequential_worst",
               "runs_per_s_cluster", "runs_per_s_cluster_after_start",
               "speedup_vs_sequential", "speedup_vs_sequential_worst",
@@ -50,3 +54,11 @@ def test_bench_quick_writes_the_contract(tmp_path):
         sweep["runs_per_s_cluster_after_start"] / sweep["runs_per_s_sequential"]
     assert sweep["runs_per_s_cluster"] <= sweep["runs_per_s_cluster_after_start"]
     assert "sweep, local cluster" in proc.stdout
+    in_process = data["in_process"]
+    assert in_process["baseline_backend"] == "ipopt" and in_process["scenarios"] == \
+        ["straight", "left", "right", "moving"]
+    assert 0 < in_process["realtime_factor_worst"] <= in_process["realtime_factor"]
+    assert in_process["ratio_vs_baseline"] == \
+        in_process["realtime_factor"] / in_process["baseline_realtime_factor"]
+    assert data["loop"]["realtime_factor_in_process"] == in_process["realtime_factor"]
+    assert "in-process loop, paper scenarios" in proc.stdout

@@ -157,7 +157,7 @@ def bench_planner(backend: str, repetitions: int) -> dict:
 
 
 def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
-    from ecu.follower import FollowerParams, FollowerState, Measurement, follower_step
+    from ecu.follower import FollowerParams, FollowerState, Measurement, follower_step, prepare
     from plant.model import PlantModel
     from plant.scenario import BUILTIN_SCENARIOS
     from plant.world import World
@@ -168,6 +168,7 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
     n = len(cols["tick"])
     # follower: replay the samples with their references
     params = FollowerParams()
+    prepare(params)  # its compiled function, built now (else the first steps run on floats)
     follower_times = []
     cols = {k: v.tolist() for k, v in cols.items()}  # Python floats, as the ECU decodes them
     samples = []
@@ -241,12 +242,18 @@ def bench_loop(backend: str, repetitions: int) -> dict:
         return {"realtime_factor_lockstep": 0.0, "latency_us_p50": 0.0, "latency_us_p99": 0.0,
                 "late_commands": -1, "ticks": 0, "error": errors[0]}
     rt_bus = [r["bus"] for r in realtime]
+    late_fractions = [b["late_commands"] / max(r["ticks"], 1) for b, r in zip(rt_bus, realtime)]
     return {
         "realtime_factor_lockstep": float(statistics.median(r["realtime_factor"]
                                                             for r in lockstep)),
+        "realtime_factor_lockstep_worst": float(min(r["realtime_factor"] for r in lockstep)),
         "latency_us_p50": float(statistics.median(b["latency_us_p50"] for b in rt_bus)),
         "latency_us_p99": float(statistics.median(b["latency_us_p99"] for b in rt_bus)),
+        "latency_us_p99_worst": float(max(b["latency_us_p99"] for b in rt_bus)),
         "late_commands": int(statistics.median(b["late_commands"] for b in rt_bus)),
+        "late_fraction": float(statistics.median(late_fractions)),
+        "late_fraction_worst": float(max(late_fractions)),
+        "timing_valid": [bool(r.get("timing", {}).get("valid")) for r in realtime],
         "ticks": int(statistics.median(r["ticks"] for r in realtime)),
         "tick_jitter_us_p99": float(statistics.median(b.get("tick_jitter_us_p99", 0.0)
                                                       for b in rt_bus)),
@@ -263,6 +270,44 @@ def bench_loop(backend: str, repetitions: int) -> dict:
         "interface": realtime[0]["interface"],
         "repetitions": repetitions,
     }
+
+
+def bench_in_process(backend: str, repetitions: int) -> dict:
+    """The in-process closed loop's real-time factor (simulated over wall time) on the paper's
+    four scenarios, with ``backend`` and, as the baseline in this process, plain IPOPT; one
+    planner and plant model per back end, built before the first run (as a campaign worker
+    does), and a warm-up run of each scenario excluded."""
+    from dataclasses import replace
+    from bus_tools.app.closed_loop import run_closed_loop
+    from ecu.controller import Controller, ControllerSettings
+    from ecu.follower import prepare
+    from plant.model import PlantModel
+    from plant.scenario import BUILTIN_SCENARIOS
+    model = PlantModel()
+    model.prepare()
+    out: dict = {"scenarios": list(BUILTIN_SCENARIOS), "repetitions": repetitions}
+    for label, name in (("", backend), ("baseline_", "ipopt")):
+        settings = replace(ControllerSettings(), solver=SolverSettings(backend=name))
+        prepare(settings.follower)
+        planner = MotionPlanner(settings.planner, settings.solver)
+        factors, tick_us = [], []
+        for rep in range(repetitions + 1):
+            for scenario in BUILTIN_SCENARIOS.values():
+                result = run_closed_loop(scenario, settings, keep_trace=False, model=model,
+                                         controller=Controller(settings, planner=planner))
+                if rep:
+                    summary = result.summary
+                    factors.append(summary["sim_time_s"] / summary["wall_time_s"])
+                    solve_s = sum(r.solve_ms for r in result.controller.records
+                                  if r.solve_ms == r.solve_ms) * 1e-3
+                    tick_us.append((summary["wall_time_s"] - solve_s) / result.world.tick * 1e6)
+        out.update({f"{label}backend": name,
+                    f"{label}realtime_factor": float(statistics.median(factors)),
+                    f"{label}realtime_factor_worst": float(min(factors)),
+                    f"{label}tick_us_without_solves": float(statistics.median(tick_us)),
+                    f"{label}tick_us_without_solves_worst": float(max(tick_us))})
+    out["ratio_vs_baseline"] = out["realtime_factor"] / out["baseline_realtime_factor"]
+    return out
 
 
 def bench_sweep(repetitions: int, quick: bool) -> dict:
@@ -324,8 +369,11 @@ def run_bench(args) -> int:
     results["planner"] = bench_planner(backend, reps)
     results["follower"], results["plant"] = bench_follower_and_plant(reps)
     results["loop"] = bench_loop(backend, 1 if args.quick else 3)
+    results["in_process"] = bench_in_process(backend, 1 if args.quick else 3)
     results["sweep"] = bench_sweep(1 if args.quick else 2, args.quick)
-    results["loop"]["realtime_factor_in_process"] = results["sweep"]["realtime_factor_in_process"]
+    results["loop"]["realtime_factor_in_process"] = results["in_process"]["realtime_factor"]
+    results["loop"]["realtime_factor_in_process_worst"] = \
+        results["in_process"]["realtime_factor_worst"]
     results["wall_time_s"] = time.perf_counter() - started
     print(format_bench(results))
     if args.json:
@@ -363,11 +411,14 @@ def format_bench(r: dict) -> str:
     else:
         lines += [
             f"{'lockstep real-time factor (2 procs)':38s} {lo['realtime_factor_lockstep']:10.2f}x"
-            f"{'':21s} {'>=5x':>14s}",
+            f" {'worst':>9s} {lo.get('realtime_factor_lockstep_worst', 0.0):9.2f}x {'>=5x':>14s}",
             f"{'real time latency tick->cmd [us]':38s} {lo['latency_us_p50']:10.0f} "
             f"{lo['latency_us_p99']:10.0f}{'':11s} {'p99<=500':>14s}",
+            f"{'  p99, worst repetition [us]':38s} {lo.get('latency_us_p99_worst', 0.0):10.0f}",
             f"{'real time late commands':38s} {lo['late_commands']:10d} of {lo['ticks']} "
             f"({100 * lo['late_commands'] / max(lo['ticks'], 1):.2f} %){'':3s} {'<=0.1 %':>10s}",
+            f"{'  late, worst repetition':38s} {100 * lo.get('late_fraction_worst', 0.0):9.2f} %"
+            f"{'':4s} timing valid: {lo.get('timing_valid')}",
             f"{'real time missed plans (moving)':38s} {lo['missed_plans_realtime']:10d}"
             f"{'':21s} {'0':>14s}",
         ]
@@ -375,6 +426,17 @@ def format_bench(r: dict) -> str:
             plans = lo.get("plans_realtime_by_scenario", {}).get(name, [])
             lines.append(f"{'  missed plans, ' + name + ' (per run)':38s} "
                          f"{', '.join(f'{m} of {n}' for m, n in zip(missed, plans)):>10s}")
+    ip = r.get("in_process")
+    if ip:
+        lines += [
+            f"{'in-process loop, paper scenarios [x rt]':38s} {ip['realtime_factor']:10.2f} "
+            f"{'worst':>10s} {ip['realtime_factor_worst']:10.2f} {'>=10x':>14s}",
+            f"{'  baseline ' + ip['baseline_backend'] + ' [x rt]':38s} "
+            f"{ip['baseline_realtime_factor']:10.2f} {'worst':>10s} "
+            f"{ip['baseline_realtime_factor_worst']:10.2f}",
+            f"{'  tick without solves [us]':38s} {ip['tick_us_without_solves']:10.1f} "
+            f"{'worst':>10s} {ip['tick_us_without_solves_worst']:10.1f} {'<50':>14s}",
+        ]
     sw = r.get("sweep")
     if sw:
         lines += [
@@ -385,7 +447,7 @@ def format_bench(r: dict) -> str:
             f"{sw['runs_per_s_cluster']:10.2f}",
             f"{'  speed-up vs sequential (worst)':38s} {sw['speedup_vs_sequential']:10.2f}x"
             f" {sw['speedup_vs_sequential_worst']:9.2f}x{'':10s} {'>=1.8x':>14s}",
-            f"{'in-process closed loop [x real time]':38s} "
+            f"{'  sweep runs in process [x real time]':38s} "
             f"{sw['realtime_factor_in_process']:10.2f} {'worst':>10s} "
             f"{sw['realtime_factor_in_process_worst']:10.2f} {'>=10x':>14s}",
         ]

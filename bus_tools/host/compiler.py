@@ -1,5 +1,7 @@
 """Compiling generated C: one driver for the planner's JIT (casadi compiles the NLP's functions
-through a shell command) and the plant's code generation (a shared library cached on disk).
+through a shell command) and the code generation of the plant's tick and the ECU's follower (a
+shared library cached on disk, ``compiled_function``, evaluated in place on caller-owned memory
+through ``in_place_evaluator``).
 
 ``$MOOSE_HIL_NO_COMPILE`` (any non-empty value) keeps both interpreted; ``$CC`` names the
 compiler (else gcc, else cc); ``$MOOSE_HIL_CACHE`` is where compiled libraries are kept (else
@@ -113,3 +115,18 @@ def _compile(compiler: str, name: str, source: str, cache: Path, library: Path) 
         if proc.returncode != 0:
             raise RuntimeError(proc.stderr[-500:])
         os.replace(built, library)  # atomic: a concurrent process sees all or nothing
+
+
+def in_place_evaluator(fn: ca.Function, arguments, results) -> tuple:
+    """``(evaluate, buffer)``: ``evaluate()`` evaluates ``fn`` reading its inputs from
+    ``arguments`` and writing its outputs into ``results`` (writable float64 buffers, one per
+    input and output: numpy arrays, ``memoryview(bytearray).cast("d")``), in place: about
+    0.2-0.5 us of call overhead instead of tens of microseconds for converting arguments to DM
+    and back. The caller keeps ``buffer`` alive as long as it calls ``evaluate`` (``evaluate``
+    holds only its address)."""
+    buffer, evaluate = fn.buffer()
+    for i, memory in enumerate(arguments):
+        buffer.set_arg(i, memoryview(memory))
+    for i, memory in enumerate(results):
+        buffer.set_res(i, memoryview(memory))
+    return evaluate, buffer
