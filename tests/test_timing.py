@@ -148,10 +148,11 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
     # (machine busy time minus the run's own processes). An attempt on a busy host does not
     # count. The virtual machines this runs on also lose a virtual CPU to their host for up to
     # 100 ms now and then, unseen by the guest (a SCHED_FIFO loop alone on an idle guest sees
-    # it), and the verdict rightly flags such a run: one of three quiet attempts must be valid;
-    # a wrong verdict fails all three.
+    # it; a SCHED_FIFO loop alone wakes more than 0.5 ms late on up to 1 % of its ticks), and
+    # the verdict rightly flags such a run: one of five quiet attempts must be valid (quiet
+    # runs here were valid 3 times in 5); a verdict that is never valid fails all five.
     quiet_attempts, busy_hosts = [], []
-    for attempt in range(6):
+    for attempt in range(8):
         log = tmp_path / f"quiet{attempt}.blf"
         machine, ours, wall = _machine_busy_s(), _children_cpu_s(), time.monotonic()
         summary, output = realtime_run(tmp_path, f"quiet{attempt}", "--log", str(log))
@@ -181,8 +182,8 @@ def test_a_quiet_realtime_run_is_valid(tmp_path):
             assert report["max_abs_diff"].get("s", 0.0) < 0.01
             assert report["max_abs_diff"].get("vx", 0.0) < 0.01
             return
-        if len(quiet_attempts) == 3:
-            pytest.fail(f"three quiet real-time runs all judged not valid: {quiet_attempts}")
+        if len(quiet_attempts) == 5:
+            pytest.fail(f"five quiet real-time runs all judged not valid: {quiet_attempts}")
     if not quiet_attempts:
         pytest.skip(f"the host was never quiet: other processes used {busy_hosts} cores "
                     "during the attempts")
