@@ -82,6 +82,9 @@ class TestUdpMulticastTwoProcesses:
         assert summary["interface"] == "udp_multicast"
         assert summary["ecu"]["planner_backend"] == "ipopt"  # auto: the paper's, in lockstep
         assert summary["processes"] == {"plant_exit": 0, "ecu_exit": 0}
+        # the ECU's safety net reports as in process: it never acts in the paper's runs
+        assert summary["safety"] == in_process[name]["safety"]
+        assert summary["safety"]["fallback_engaged"] is False
         # the summary's contract (the README)
         for key in ("scenario", "mode", "interface", "channel", "v_at_obstacle_kmh",
                     "min_obstacle_clearance_m", "max_abs_e_m", "collision", "off_road",

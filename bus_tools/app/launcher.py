@@ -157,6 +157,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
                    "planner_backend": ecu.get("planner_backend"),
                    "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
                    "rejected_by_reason": ecu.get("rejected_by_reason")}
+        run.safety = ecu.get("safety")  # the ECU's safety net, as in process
         if run.faults is not None and "faults_applied" in ecu:
             run.faults["ecu"] = ecu["faults_applied"]
     from bus_tools.host.timing import verdict

@@ -101,7 +101,8 @@ class RunSummary:
     """Why the run ended (the end of the road, stopped, the tick limit, an error)."""
     # --- known to some runs only (absent from the JSON object when None) -------------------
     safety: dict | None = None
-    """In process: the safety net's record (``Controller.safety_summary``)."""
+    """The ECU's safety net: plans left or refused, the fallback (``Controller.safety_summary``;
+    in process, and from the ECU's report in ``moose-hil run``)."""
     bus: dict | None = None
     """On a bus: frames sent, received and rejected, timeouts, latencies."""
     timing: dict | None = None

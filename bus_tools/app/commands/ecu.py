@@ -59,6 +59,8 @@ def cmd_ecu(args) -> int:
                                       "mu_hat": controller.planner.mu_hat,
                                       "planner_backend": node.planner_backend,
                                       "timing": node.timing(),
+                                      "safety": (node.controller.safety_summary()
+                                                 if node.controller is not None else None),
                                       **result.bus})
         if recorder is not None:
             recorder.finish(node)
