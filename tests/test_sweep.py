@@ -496,3 +496,23 @@ def test_the_documented_spec_and_scenario_files_are_valid():
     for path in (REPO / "examples" / "sweeps").glob("*.toml"):
         from bus_tools.app.campaign.spec import load_spec
         assert load_spec(path).controllers == ("paper", "robust", "aeb"), path
+
+
+def test_a_batch_half_written_by_a_killed_sweep_is_cleaned_up_at_the_end(tmp_path):
+    """A sweep killed while it wrote a batch leaves the batch's temporary file in parts/; the
+    resumed sweep never reads it (its runs run again) and removes it with the parts."""
+    from bus_tools.app.campaign.results import PARTS, RESULTS, ResultStore
+    from bus_tools.app.campaign.runner import outcome
+    cases = grid_cases(parse_spec({"name": "t", "base": "straight",
+                                   "axes": {"initial_speed_kmh": [60.0, 70.0]}}))
+    first = ResultStore(tmp_path)
+    first.add(outcome(cases[0], None, error="RuntimeError: stand-in"))
+    first.flush()
+    stray = tmp_path / PARTS / ".part-00002.parquet.0123abcd.partial"
+    stray.write_bytes(b"PAR1 cut short")
+    resumed = ResultStore(tmp_path)
+    assert resumed.load() == 1
+    resumed.add(outcome(cases[1], None, error="RuntimeError: stand-in"))
+    table = resumed.finish([case.run_key for case in cases])
+    assert table.num_rows == 2 and (tmp_path / RESULTS).exists()
+    assert not (tmp_path / PARTS).exists()

@@ -146,6 +146,9 @@ class ResultStore:
         _atomic_table(table, self.out_dir / RESULTS)
         for part in (self.out_dir / PARTS).glob("part-*.parquet"):
             part.unlink()
+        # a batch half-written when an earlier sweep was killed: never read, its runs ran again
+        for partial in (self.out_dir / PARTS).glob(".part-*.partial"):
+            partial.unlink()
         if (self.out_dir / PARTS).is_dir() and not any((self.out_dir / PARTS).iterdir()):
             (self.out_dir / PARTS).rmdir()
         return table
