@@ -24,6 +24,14 @@ MAX_BRAKE_TORQUE_NM = 6000.0
 """Brake torques are clipped to [-MAX_BRAKE_TORQUE_NM, 0] (the actuator's range)."""
 MAX_STEER_RATE_RADPS = 10.0
 """Steering rate is clipped to +-MAX_STEER_RATE_RADPS (the actuator's range)."""
+MAX_STEER_ANGLE_RAD = 0.9
+"""The rack's end stop (beyond the paper, which has none): a steering rate that would turn the
+wheels further than +-MAX_STEER_ANGLE_RAD is held at 0. One tick at the highest rate
+overshoots by at most 0.01 rad, inside the DBC's [-1, 1] rad of PLANT_STATE.delta. Below
+about 3 m/s, at the end of the braking, the follower's steering law (36) winds the wheels up
+(the paper's four runs in process reach 0.30-0.84 rad under 2.2 m/s, never the stop); a real
+time right turn, a few ticks later to stop, reached 1.01 rad, which no state frame can carry,
+and the plant aborted."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,7 @@ class ObstacleObservation:
 
 _VX_DOT, _VY_DOT = OUT["vx_dot"], OUT["vy_dot"]
 _S, _E, _VX, _VY = IDX["s"], IDX["e"], IDX["vx"], IDX["vy"]
+_DELTA = IDX["delta"]
 _new_sample = object.__new__
 
 
@@ -126,7 +135,12 @@ class World:
         t_1, t_2, t_3, t_4 = (t_1 if t_1 < 0.0 else 0.0, t_2 if t_2 < 0.0 else 0.0,
                               t_3 if t_3 < 0.0 else 0.0, t_4 if t_4 < 0.0 else 0.0)
         low = -MAX_BRAKE_TORQUE_NM
-        self.u[:] = (steer if steer > -MAX_STEER_RATE_RADPS else -MAX_STEER_RATE_RADPS,
+        steer = steer if steer > -MAX_STEER_RATE_RADPS else -MAX_STEER_RATE_RADPS
+        delta = self.x[_DELTA]
+        if (delta >= MAX_STEER_ANGLE_RAD and steer > 0.0) or \
+                (delta <= -MAX_STEER_ANGLE_RAD and steer < 0.0):
+            steer = 0.0  # at the end stop: the wheels turn no further that way
+        self.u[:] = (steer,
                      t_1 if t_1 > low else low, t_2 if t_2 > low else low,
                      t_3 if t_3 > low else low, t_4 if t_4 > low else low)
 

@@ -54,6 +54,8 @@ def test_bench_quick_writes_the_contract(tmp_path):
         sweep["runs_per_s_cluster_after_start"] / sweep["runs_per_s_sequential"]
     assert sweep["runs_per_s_cluster"] <= sweep["runs_per_s_cluster_after_start"]
     assert "sweep, local cluster" in proc.stdout
+    # the two-process runs ran (a run that fails is the loop's error, shown in the output)
+    assert "error" not in data["loop"], data["loop"]["error"]
     in_process = data["in_process"]
     assert in_process["baseline_backend"] == "ipopt" and in_process["scenarios"] == \
         ["straight", "left", "right", "moving"]

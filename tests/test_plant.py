@@ -201,3 +201,18 @@ def test_judge_reports_null_speed_at_an_obstacle_never_reached():
     result = judge.result()
     assert result["reached_obstacle"] is True
     assert result["v_at_obstacle_kmh"] == pytest.approx(18.0)
+
+
+def test_the_wheels_stop_at_the_rack_end_and_turn_back_from_it():
+    """A steering rate held at its maximum turns the wheels to the end stop and no further
+    (the state frame's delta stays inside the DBC's [-1, 1] rad); the other way they turn."""
+    from plant.world import MAX_STEER_ANGLE_RAD, MAX_STEER_RATE_RADPS
+    world = World(BUILTIN_SCENARIOS["straight"])
+    for _ in range(200):  # 0.2 s at 10 rad/s would be 2 rad
+        world.apply(MAX_STEER_RATE_RADPS, (0.0, 0.0, 0.0, 0.0))
+        world.advance()
+    delta = world.sample().delta
+    assert MAX_STEER_ANGLE_RAD <= delta <= MAX_STEER_ANGLE_RAD + 0.011
+    world.apply(-MAX_STEER_RATE_RADPS, (0.0, 0.0, 0.0, 0.0))
+    world.advance()
+    assert world.sample().delta < delta - 0.009

@@ -239,8 +239,10 @@ def bench_loop(backend: str, repetitions: int) -> dict:
               for name in ("straight", "left", "right")}
     errors = [r["error"] for r in lockstep + realtime + list(others.values()) if "error" in r]
     if errors:
-        return {"realtime_factor_lockstep": 0.0, "latency_us_p50": 0.0, "latency_us_p99": 0.0,
-                "late_commands": -1, "ticks": 0, "error": errors[0]}
+        return {"realtime_factor_lockstep": 0.0, "realtime_factor_lockstep_worst": 0.0,
+                "latency_us_p50": 0.0, "latency_us_p99": 0.0, "latency_us_p99_worst": 0.0,
+                "late_commands": -1, "late_fraction": 1.0, "late_fraction_worst": 1.0,
+                "ticks": 0, "error": errors[0]}
     rt_bus = [r["bus"] for r in realtime]
     late_fractions = [b["late_commands"] / max(r["ticks"], 1) for b, r in zip(rt_bus, realtime)]
     return {
