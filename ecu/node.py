@@ -30,7 +30,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from bus_tools.can.bus import open_bus
-from bus_tools.core.tick import REFERENCE_PERIOD_TICKS, STATUS_PERIOD_TICKS, TICK_NS, TICK_S
+from bus_tools.core.tick import (REFERENCE_PERIOD_TICKS, STATUS_PERIOD_TICKS, TICK_NS, TICK_S,
+                                 TICK_US)
 from bus_tools.core.trace import ECU_FIELDS, Trace, controller_values
 from bus_tools.errors import NodeError
 from bus_tools.can.node_bus import NodeBus
@@ -307,7 +308,7 @@ class EcuNode:
         """What the ECU measured of its own real-time behaviour (None in lockstep)."""
         if self.result.mode != "realtime":
             return None
-        from bus_tools.host.timing import TICK_US, thread_schedstat
+        from bus_tools.host.timing import thread_schedstat
         response = self._response_us
         waits = self._plan_waits
         out = {"steps": len(response),

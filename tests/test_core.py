@@ -40,7 +40,6 @@ def test_trace_grows_past_its_capacity_and_keeps_every_row():
     assert len(trace) == 10 and list(columns) == ["tick", "time_s", "s"]
     np.testing.assert_array_equal(columns["tick"], np.arange(10))
     np.testing.assert_array_equal(trace.columns(start=7)["s"], [3.5, 4.0, 4.5])
-    assert trace.last("s") == 4.5 and np.isnan(Trace(("a",)).last("a"))
     assert Trace(("a", "b")).columns()["a"].shape == (0,)
     with pytest.raises(ValueError, match="repeat"):
         Trace(("a", "a"))

@@ -29,6 +29,8 @@ import numpy as np
 
 from ecu.planner import MotionPlanner, SolverSettings
 
+from ..core.tick import TICK_S
+
 
 def machine_description() -> str:
     cpu = platform.processor() or "unknown cpu"
@@ -184,7 +186,7 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
         times = []
         for meas, av, ap, sg in samples:
             t0 = time.perf_counter_ns()
-            follower_step(params, state, meas, av, ap, sg, 1e-3)
+            follower_step(params, state, meas, av, ap, sg, TICK_S)
             times.append(time.perf_counter_ns() - t0)
         if rep:
             follower_times += times

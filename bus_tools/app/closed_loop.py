@@ -25,6 +25,7 @@ from ..core.trace import IN_PROCESS_FIELDS, Trace, controller_values, vehicle_va
 
 log = logging.getLogger(__name__)
 
+
 def road_knowledge(scenario: Scenario) -> RoadKnowledge:
     """What the road frames tell the ECU about a scenario's road."""
     return RoadKnowledge(tuple(c.from_s_m for c in scenario.curvature),

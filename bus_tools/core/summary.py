@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import statistics
 from collections.abc import Iterable
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
 
@@ -154,7 +154,7 @@ class RunSummary:
         data.update(sim_time_s=self.sim_time_s, wall_time_s=self.wall_time_s,
                     end_reason=self.end_reason)
         for f in fields(self):
-            if f.name in _REQUIRED or f.name == "extra":
+            if f.default is MISSING:  # written above (the contract's keys), or ``extra``
                 continue
             value = getattr(self, f.name)
             if value is not None or (f.name == "fallback" and self.fallback_engaged is not None):
@@ -171,7 +171,3 @@ class RunSummary:
         known = {f.name for f in fields(cls)} - {"outcome", "plans", "extra"}
         kwargs = {name: rest.pop(name) for name in list(rest) if name in known}
         return cls(outcome=outcome, plans=PlansSummary(**plans), extra=rest, **kwargs)
-
-
-_REQUIRED = {"scenario", "mode", "interface", "channel", "outcome", "plans", "sim_time_s",
-             "wall_time_s", "end_reason"}

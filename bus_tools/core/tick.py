@@ -18,8 +18,3 @@ REFERENCE_PERIOD_TICKS = 10
 """The ECU sends its reference every 10 ms: ``ECU_REFERENCE``'s cycle."""
 STATUS_PERIOD_TICKS = 100
 """Both nodes send their status every 100 ms: ``ECU_STATUS``'s and ``PLANT_STATUS``'s cycle."""
-
-
-def tick_time_s(tick: int) -> float:
-    """The simulation time of ``tick`` in seconds."""
-    return tick * TICK_S

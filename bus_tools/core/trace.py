@@ -95,7 +95,3 @@ class Trace:
     def columns(self, start: int = 0) -> dict[str, np.ndarray]:
         rows = self._rows[start:self._count]
         return {name: rows[:, i] for i, name in enumerate(self.fields)}
-
-    def last(self, name: str) -> float:
-        """The newest row's ``name`` (NaN when there is no row)."""
-        return float(self._rows[self._count - 1, self._index[name]]) if self._count else np.nan
