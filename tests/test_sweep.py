@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -402,6 +403,34 @@ def test_a_dask_cluster_gives_the_same_results_even_when_a_worker_dies(aeb_refer
     assert _outcomes(out) == _outcomes(root / "reference")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scheduler"] == address and summary["counts"]["aeb"]["errors"] == 0
+
+
+@pytest.mark.slow
+def test_the_local_clusters_workers_start_without_the_trim_threshold_and_profiler():
+    from bus_tools.app.campaign.engine import _client
+    from bus_tools.host.allocator import TRIM_THRESHOLD_ENV
+    client, cluster = _client(None, 1)
+    try:
+        import dask
+        seen = client.run(lambda: (os.environ.get(TRIM_THRESHOLD_ENV),
+                                   os.environ.get("OMP_NUM_THREADS"),
+                                   dask.config.get("distributed.worker.profile.enabled")))
+    finally:
+        client.close()
+        cluster.close()
+    assert list(seen.values()) == [(None, "1", False)]
+    # the main process's own configuration is left as it was
+    assert dask.config.get("distributed.worker.profile.enabled") is True
+
+
+def test_dasks_info_lines_stay_quiet_whenever_dask_is_first_imported():
+    # in a fresh process: importing distributed sets its loggers to INFO, after ours or not
+    code = ("import logging; from bus_tools.app.commands.sweep import quiet_dask_logging; "
+            "quiet_dask_logging(); import distributed.batched; "
+            "print(logging.getLogger('distributed.batched').getEffectiveLevel())")
+    proc = subprocess.run([PYTHON, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert int(proc.stdout) == logging.WARNING
 
 
 @pytest.mark.slow

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable
 
 from bus_tools.errors import MooseHilError
+from bus_tools.host.allocator import TRIM_THRESHOLD_ENV
 from .results import ResultStore, write_failures, write_summary
 from .runner import outcome, run_case
 from .spec import Case, SweepSpec, grid_cases, make_case
@@ -33,6 +34,15 @@ log = logging.getLogger(__name__)
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 CONNECT_TIMEOUT_S = 10.0
 FLUSH_EVERY_S = 10.0
+LOCAL_WORKER_CONFIG = {
+    # without the nanny's MALLOC_TRIM_THRESHOLD_ (None unsets a variable of that list): it made
+    # a run 1.3-1.4x slower (bus_tools.host.allocator)
+    f"distributed.nanny.pre-spawn-environ.{TRIM_THRESHOLD_ENV}": None,
+    # no statistical profiler: it samples the run's thread every 10 ms, which took about 8 % of
+    # the runs' time with two workers on two cores
+    "distributed.worker.profile.enabled": False,
+}
+"""The Dask settings of the local cluster's workers (docs/campaign.md, the engine's speed)."""
 SEARCH_STEPS_PER_CELL = 1000
 """Run positions of a search: cell * 1000 + probe (a bisection takes about log2 of its span
 in resolution steps, far fewer)."""
@@ -137,16 +147,18 @@ def _client(scheduler: str | None, workers: int | None):
         except (OSError, TimeoutError) as exc:
             raise SweepError(f"the Dask scheduler at {address!r} is not reachable within "
                              f"{CONNECT_TIMEOUT_S:g} s: {exc}") from exc
+    import dask
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                           silence_logs=logging.ERROR,
-                           # each worker imports the models and builds the plant model and the
-                           # paper's planner at its start (runner.dask_setup)
-                           preload=["bus_tools.app.campaign.runner"],
-                           # numerical libraries single-threaded: one run per core
-                           env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-                                "MKL_NUM_THREADS": "1"})
+    with dask.config.set(LOCAL_WORKER_CONFIG):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                               silence_logs=logging.ERROR,
+                               # each worker imports the models and builds the plant model and the
+                               # paper's planner at its start (runner.dask_setup)
+                               preload=["bus_tools.app.campaign.runner"],
+                               # numerical libraries single-threaded: one run per core
+                               env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                                    "MKL_NUM_THREADS": "1"})
     return Client(cluster), cluster
 
 

@@ -20,6 +20,7 @@ import tomllib
 from collections import OrderedDict
 from pathlib import Path
 
+from bus_tools.host.allocator import relax_trim_threshold
 from plant.params import GRAVITY_MPS2
 
 from .spec import LUMPED_FRICTION, Case
@@ -69,6 +70,7 @@ def dask_setup(worker=None) -> None:
     runs."""
     from ecu.controller import ControllerSettings
     from ecu.follower import prepare
+    relax_trim_threshold()
     _plant_model().prepare()
     _planner(ControllerSettings())
     prepare(ControllerSettings().follower)
@@ -118,6 +120,7 @@ def physics(case: Case) -> dict:
 
 def run_case(case: Case) -> dict:
     """Run ``case`` and return its result row (the columns of ``results.SCHEMA``)."""
+    relax_trim_threshold()  # a worker of any cluster, preloaded or not (host.allocator)
     started = time.perf_counter()
     try:
         if case.mode == "in-process":

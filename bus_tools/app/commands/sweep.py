@@ -9,6 +9,17 @@ from pathlib import Path
 
 from ..options import CliError
 
+DASK_LOGGERS = ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
+                "distributed.http.proxy", "distributed.worker")
+
+
+def quiet_dask_logging() -> None:
+    """Dask's loggers at WARNING: its INFO lines (a closed comm at the cluster's shutdown, say)
+    would bury the progress bar and break ``-q``."""
+    import distributed  # noqa: F401 - its import sets the levels of its loggers: ours come after
+    for name in DASK_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+
 
 def cmd_sweep(args) -> int:
     """The campaign (docs/campaign.md): the spec's runs on Dask, the results in --out."""
@@ -23,10 +34,8 @@ def cmd_sweep(args) -> int:
     if args.workers is not None and args.scheduler:
         raise CliError("--workers and --scheduler: expected one of them (an existing cluster "
                        "has its own workers)")
-    if not args.debug:  # Dask's own INFO lines would bury the progress bar
-        for name in ("distributed", "distributed.scheduler", "distributed.nanny",
-                     "distributed.core", "distributed.http.proxy", "distributed.worker"):
-            logging.getLogger(name).setLevel(logging.WARNING)
+    if not args.debug:
+        quiet_dask_logging()
     shown = {"dashboard": False, "last": 0.0}
     tty = sys.stderr.isatty()
 
