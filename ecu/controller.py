@@ -72,12 +72,21 @@ class ControllerSettings:
     the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
     deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
     plan timing is simulated (not ``ExecutionSettings.deadline``), the first plan starts at
-    detection from the measured state instead of after 2 m of straight braking."""
+    detection from the measured state instead of after 2 m of straight braking (and, with
+    ``robust_friction_excess``, no plan that needs more friction than mu_hat)."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the
     limit, gamma_T mux g (38d), counts (measured: the straight-line braking from 70 km/h stops
     0.76 m, 39 ms, later than that deceleration alone says)."""
+    robust_friction_excess: float | None = None
+    """``robust`` only, off by default: refuse a solved plan whose friction slack mu of (11)
+    exceeds mu_hat by more than this fraction of it (0.01: 1 %), a plan that asks for friction
+    the car does not have. The previous plan stays in use, as for a failed plan (with the
+    safety net, the fallback once the car leaves that one). None: such plans are used, as in
+    ``paper``, where the penalty c_mu (11) alone decides. Measured with 0.01 against robust
+    without it (docs/controller.md, the controller variants): far fewer runs more than 2 m
+    past an edge, but more collisions with a moose that walks."""
     safety_net: bool = True
     """``paper`` only, beyond the paper (``ecu/safety.py``): a solved plan is used only while
     the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked every step
@@ -130,8 +139,9 @@ class SafetyEvent:
     s_m: float
     kind: str
     """``plan_left`` (the car left the active plan), ``not_on_new_plan`` (a new plan refused
-    at its start), ``past_last_plan`` (past the end of the last plan), ``off_road`` (off the
-    road while braking along the path), ``plan_resumed``."""
+    at its start), ``friction_refused`` (a new plan refused for the friction it needs,
+    ``robust_friction_excess``), ``past_last_plan`` (past the end of the last plan),
+    ``off_road`` (off the road while braking along the path), ``plan_resumed``."""
     plan_id: int
     reason: str
 
@@ -259,6 +269,8 @@ class Controller:
         self._last_solved = plan if usable else self._last_solved
         if usable and plan.best_effort:
             usable = self._best_effort_acceptable(plan)
+        if usable and self.settings.kind == "robust":
+            usable = self._friction_available(plan)
         if usable and self.settings.safety_net:
             usable = self._car_on_new_plan(plan)
         if usable:
@@ -303,6 +315,18 @@ class Controller:
                          "beyond what its start forces", plan.plan_id, plan.start_s_m, beyond)
                 return False
         return policy != "none"
+
+    def _friction_available(self, plan: Plan) -> bool:
+        """``robust_friction_excess``: a plan that needs more friction than mu_hat allows is
+        refused (a ``friction_refused`` safety event)."""
+        excess = self.settings.robust_friction_excess
+        mu_hat = self.settings.planner.mu_hat
+        if excess is None or plan.mu <= mu_hat * (1.0 + excess):
+            return True
+        self._safety_event("friction_refused", plan.plan_id,
+                           f"the plan needs mu {plan.mu:.3f} > mu_hat {mu_hat:.3f} "
+                           f"(+{100 * excess:g} %)")
+        return False
 
     def _car_on_new_plan(self, plan: Plan) -> bool:
         """A new plan becomes active only if the car is on it at its start."""
@@ -380,7 +404,8 @@ class Controller:
                       if ev.kind in ("plan_left", "past_last_plan", "off_road")), None)
         return {
             "plans_left": sum(1 for ev in events if ev.kind == "plan_left"),
-            "plans_refused": sum(1 for ev in events if ev.kind == "not_on_new_plan"),
+            "plans_refused": sum(1 for ev in events
+                                 if ev.kind in ("not_on_new_plan", "friction_refused")),
             "fallback_engaged": first is not None,
             "fallback_first": None if first is None else
             {"time_s": first.time_s, "s_m": first.s_m, "kind": first.kind,

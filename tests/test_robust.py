@@ -56,3 +56,30 @@ def test_where_straight_braking_stops_short_robust_is_as_safe_as_aeb_on_a_curve(
     assert not aeb.summary["collision"] and not aeb.summary["off_road"]
     assert not robust.summary["collision"] and not robust.summary["off_road"]
     assert not robust.summary["reached_obstacle"] and robust.summary["plans"]["count"] == 0
+
+
+def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
+    # 100 km/h, the moose 16 m ahead on a right curve (a cell of examples/sweeps/grid144.toml):
+    # plain IPOPT solves plans that need far more friction than mu_hat, and a car that follows
+    # them turns across the road
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
+                               "road_half_width_m": 3.0, "end_s_m": 50.0,
+                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.005}],
+                               "obstacle": {"from_s_m": 16.0, "to_s_m": 18.0, "edge_m": 1.6}})
+    without_settings = controller_settings("robust")
+    assert without_settings.robust_friction_excess is None  # off by default
+    robust_settings = replace(without_settings, robust_friction_excess=0.01)
+    mu_limit = robust_settings.planner.mu_hat * 1.01
+    paper = run_closed_loop(cell, controller_settings("paper"))
+    robust = run_closed_loop(cell, robust_settings)
+    without = run_closed_loop(cell, without_settings)
+    # the paper's controller flies such plans, and so does robust without the refusal
+    assert any(plan.mu > mu_limit for plan in paper.controller.plans)
+    assert any(plan.mu > mu_limit for plan in without.controller.plans)
+    assert paper.summary["max_past_edge_m"] > 2.0 and without.summary["max_past_edge_m"] > 2.0
+    # with it, robust refuses them, never flies one, and stays within 2 m of the road
+    refused = [ev for ev in robust.controller.safety_events if ev.kind == "friction_refused"]
+    assert refused and robust.summary["safety"]["plans_refused"] >= len(refused)
+    assert all(plan.mu <= mu_limit for plan in robust.controller.plans)
+    assert robust.summary["max_past_edge_m"] <= 2.0
+    assert "stopped" in robust.summary["end_reason"] or "end_s" in robust.summary["end_reason"]
