@@ -77,6 +77,9 @@ class EcuSettings:
     realtime_priority: int = 10
     """Real time: the 1 kHz loop tries SCHED_FIFO with this priority, else nice -5 (0: do not
     try; the loop stays at normal priority)."""
+    lockstep_busy_poll_us: float = 0.0
+    """Lockstep: poll the bus for the next state for up to this long before blocking (0: block
+    at once); as the plant's setting of that name."""
     lockstep_execution: ExecutionSettings = ExecutionSettings(ExecutionMode.OVERLAPPED)
     """Lockstep: how the solves run. ``overlapped`` (the default): each plan is solved on a
     worker thread while the ticks before its start go on, and waited for at its start (the
@@ -195,6 +198,8 @@ class EcuNode:
                 self.planner = MotionPlanner(self.planner.params, solver)
                 self.planner.warm_up()
         self.planner_backend = solver.backend
+        if not realtime:
+            self.nb.busy_poll_ns = int(self.settings.lockstep_busy_poll_us * 1e3)
         if realtime:
             self.nb.defer_log()  # a --log is written after the run, not inside a tick
             from bus_tools.host.realtime import raise_priority

@@ -69,6 +69,11 @@ class PlantSettings:
     """Safety limit on the run's length (60 s simulated)."""
     realtime_priority: int = 10
     """Real time: try SCHED_FIFO with this priority, else nice -5 (0: do not try)."""
+    lockstep_busy_poll_us: float = 0.0
+    """Lockstep: poll the bus for the ECU's answer for up to this long before blocking (0:
+    block at once). Faster on a VM, where a blocking wait's sleep and wake-up cost more than the
+    exchange; it takes a core while it polls: leave it at 0 when more nodes than cores run
+    (NodeBus.busy_poll_ns)."""
     lockstep_resend_ms: float = 0.0
     """Lockstep: resend the state frame of a tick not answered within this wall time (0: never;
     the launcher sets 50 ms when faults can lose frames)."""
@@ -417,6 +422,7 @@ class PlantNode:
                 finally:
                     gc.enable()
             else:
+                self.nb.busy_poll_ns = int(self.settings.lockstep_busy_poll_us * 1e3)
                 while not self.world.finished(self.settings.until_s_m) and \
                         self.world.tick < self.settings.max_ticks:
                     self._lockstep_tick()

@@ -112,6 +112,12 @@ def test_bad_fault_spec_is_named():
                 "unknown key 'explode'")
 
 
+@pytest.mark.parametrize("command", [("plant", "--scenario", "straight"), ("ecu",), ("run",)])
+def test_a_bad_busy_poll_time_is_named_before_anything_runs(command):
+    check_error(moose(*command, "--busy-poll-us", "-5"), "--busy-poll-us -5",
+                "expected 0 to 100000 microseconds")
+
+
 def test_debug_shows_the_traceback():
     proc = moose("--debug", "plant", "--scenario", "moose")
     assert proc.returncode != 0

@@ -43,6 +43,7 @@ def run_on_virtual_bus(name: str, channel: str) -> dict:
 
 
 def run_cross_process(tmp_path: Path, name: str, mode: str = "lockstep", *extra: str) -> dict:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     summary = tmp_path / f"{name}-{mode}.json"
     cmd = private_netns_command([MOOSE, "run", "--interface", "udp_multicast", "--scenario",
                                  name, "--mode", mode, "--summary", str(summary), *extra])
@@ -95,6 +96,17 @@ class TestUdpMulticastTwoProcesses:
         for key in ("frames_sent", "frames_received", "rejected", "command_timeouts",
                     "latency_us_p50", "latency_us_p99"):
             assert key in summary["bus"]
+
+    def test_busy_polling_changes_the_speed_of_lockstep_not_its_run(self, tmp_path):
+        blocking = run_cross_process(tmp_path / "blocking", "straight")
+        polling = run_cross_process(tmp_path / "polling", "straight", "lockstep",
+                                    "--busy-poll-us", "2000")
+        # lockstep replays to the bit: the same run, whatever the waiting
+        for key in ("v_at_obstacle_kmh", "min_obstacle_clearance_m", "max_abs_e_m",
+                    "final_speed_kmh", "sim_time_s", "end_reason", "safety"):
+            assert polling[key] == blocking[key], key
+        assert polling["plans"]["count"] == blocking["plans"]["count"]
+        assert polling["bus"]["command_timeouts"] == 0 and polling["bus"]["rejected"] == 0
 
     def test_moving_realtime_is_safe(self, tmp_path):
         summary = run_cross_process(tmp_path, "moving", "realtime")

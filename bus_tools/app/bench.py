@@ -6,7 +6,8 @@
   the ratio of the medians; objectives are compared plan by plan;
 - follower: one step, over the samples of a closed-loop run;
 - plant: one 1 ms tick, over a closed-loop run;
-- loop: the lockstep real-time factor of a whole scenario between two processes, and the moving
+- loop: the lockstep real-time factor of a whole scenario between two processes (blocking, and
+  with both nodes busy polling, ``--busy-poll-us``), and the moving
   scenario in real time (latency tick -> command, tick jitter, late commands), both over
   udp_multicast in a private network namespace here (vcan0 where it is up).
 
@@ -212,13 +213,17 @@ def bench_follower_and_plant(repetitions: int) -> tuple[dict, dict]:
              "ticks": int(p.size)})
 
 
-def _two_process_run(scenario: str, mode: str, backend: str) -> dict:
+LOCKSTEP_BUSY_POLL_US = 2000.0
+"""The lockstep loop's second measurement: both nodes poll up to this long before blocking."""
+
+
+def _two_process_run(scenario: str, mode: str, backend: str, *extra: str) -> dict:
     from bus_tools.host.netns import can_unshare, in_private_netns, private_netns_command
     from bus_tools.host.vcan import socketcan_available, vcan_ready
     with tempfile.TemporaryDirectory() as tmp:
         summary = Path(tmp) / "summary.json"
         moose = [sys.executable, "-m", "bus_tools.app.cli", "run", "--scenario", scenario, "--mode",
-                 mode, "--summary", str(summary), "--planner-backend", backend]
+                 mode, "--summary", str(summary), "--planner-backend", backend, *extra]
         if socketcan_available() and vcan_ready("vcan0"):
             cmd = moose
         elif in_private_netns():
@@ -235,13 +240,18 @@ def _two_process_run(scenario: str, mode: str, backend: str) -> dict:
 
 def bench_loop(backend: str, repetitions: int) -> dict:
     lockstep = [_two_process_run("straight", "lockstep", backend) for _ in range(repetitions)]
+    polling = [_two_process_run("straight", "lockstep", backend, "--busy-poll-us",
+                                repr(LOCKSTEP_BUSY_POLL_US)) for _ in range(repetitions)]
     realtime = [_two_process_run("moving", "realtime", backend) for _ in range(repetitions)]
     # the other three scenarios once each in real time: does any plan miss its 2 m?
     others = {name: _two_process_run(name, "realtime", backend)
               for name in ("straight", "left", "right")}
-    errors = [r["error"] for r in lockstep + realtime + list(others.values()) if "error" in r]
+    errors = [r["error"] for r in lockstep + polling + realtime + list(others.values())
+              if "error" in r]
     if errors:
         return {"realtime_factor_lockstep": 0.0, "realtime_factor_lockstep_worst": 0.0,
+                "realtime_factor_lockstep_busy_poll": 0.0,
+                "realtime_factor_lockstep_busy_poll_worst": 0.0,
                 "latency_us_p50": 0.0, "latency_us_p99": 0.0, "latency_us_p99_worst": 0.0,
                 "late_commands": -1, "late_fraction": 1.0, "late_fraction_worst": 1.0,
                 "ticks": 0, "error": errors[0]}
@@ -251,6 +261,10 @@ def bench_loop(backend: str, repetitions: int) -> dict:
         "realtime_factor_lockstep": float(statistics.median(r["realtime_factor"]
                                                             for r in lockstep)),
         "realtime_factor_lockstep_worst": float(min(r["realtime_factor"] for r in lockstep)),
+        "realtime_factor_lockstep_busy_poll": float(statistics.median(r["realtime_factor"]
+                                                                      for r in polling)),
+        "realtime_factor_lockstep_busy_poll_worst": float(min(r["realtime_factor"]
+                                                              for r in polling)),
         "latency_us_p50": float(statistics.median(b["latency_us_p50"] for b in rt_bus)),
         "latency_us_p99": float(statistics.median(b["latency_us_p99"] for b in rt_bus)),
         "latency_us_p99_worst": float(max(b["latency_us_p99"] for b in rt_bus)),
@@ -416,6 +430,9 @@ def format_bench(r: dict) -> str:
         lines += [
             f"{'lockstep real-time factor (2 procs)':38s} {lo['realtime_factor_lockstep']:10.2f}x"
             f" {'worst':>9s} {lo.get('realtime_factor_lockstep_worst', 0.0):9.2f}x {'>=5x':>14s}",
+            f"{'  the same, --busy-poll-us 2000':38s} "
+            f"{lo.get('realtime_factor_lockstep_busy_poll', 0.0):10.2f}x {'worst':>9s} "
+            f"{lo.get('realtime_factor_lockstep_busy_poll_worst', 0.0):9.2f}x {'>=5x':>14s}",
             f"{'real time latency tick->cmd [us]':38s} {lo['latency_us_p50']:10.0f} "
             f"{lo['latency_us_p99']:10.0f}{'':11s} {'p99<=500':>14s}",
             f"{'  p99, worst repetition [us]':38s} {lo.get('latency_us_p99_worst', 0.0):10.0f}",

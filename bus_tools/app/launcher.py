@@ -17,7 +17,7 @@ import uuid
 from pathlib import Path
 
 from ..core.summary import RunSummary
-from .options import CliError, kmh_at_obstacle, write_json
+from .options import CliError, busy_poll_us, kmh_at_obstacle, write_json
 
 log = logging.getLogger("moose_hil")
 
@@ -97,7 +97,8 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
                 [*self_command(), *debug, "record", *bus_args, *log_args,
                  "--ready-file", str(ready)], env=env)
             _wait_for_file(ready, procs["recorder"], 30.0)
-        rt_args = ["--rt-priority", str(args.rt_priority)]
+        rt_args = ["--rt-priority", str(args.rt_priority),
+                   "--busy-poll-us", repr(busy_poll_us(args))]
         ecu_cmd = [*self_command(), *debug, "ecu", *bus_args, *secoc_args, *rt_args,
                    "--trace", str(ecu_trace),
                    "--plans", str(plans_file), "--planner-backend", args.planner_backend,

@@ -46,6 +46,26 @@ def add_log_option(parser: argparse.ArgumentParser) -> None:
                              "repeatable")
 
 
+BUSY_POLL_MAX_US = 100_000.0
+
+
+def add_busy_poll_option(parser: argparse.ArgumentParser, who: str) -> None:
+    parser.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
+                        help=f"lockstep: {who} poll the bus for the answer for up to US "
+                             "microseconds before blocking (0, the default: block at once). "
+                             "About twice as fast on a VM; takes a core while polling: only "
+                             "when each node has a core of its own")
+
+
+def busy_poll_us(args) -> float:
+    """``--busy-poll-us``, checked."""
+    value = args.busy_poll_us
+    if not 0.0 <= value <= BUSY_POLL_MAX_US:
+        raise CliError(f"--busy-poll-us {value:g}: expected 0 to {BUSY_POLL_MAX_US:g} "
+                       "microseconds")
+    return value
+
+
 def add_secoc_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("command authentication (AUTOSAR SecOC style)")
     group.add_argument("--secoc-key-file", metavar="PATH",

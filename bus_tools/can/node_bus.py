@@ -37,6 +37,11 @@ class NodeBus:
         # a bus_tools.can.framelog.FrameLog: every frame this node puts on the bus and every frame
         # it receives from others (udp_multicast hands a node its own frames back: not twice)
         self.frame_log = frame_log or None
+        self.busy_poll_ns = 0
+        """Before ``recv`` blocks, poll the bus without waiting for up to this long (0: block at
+        once). Lockstep sets it (``--busy-poll-us``): each node waits for the other's answer on
+        every tick, and on a VM the sleep and wake-up of a blocking receive cost more than the
+        exchange itself (docs/bus.md, lockstep)."""
         self._echoes_own = type(bus).__name__ == "UdpMulticastBus"
         self._closed = False
         self._own_ids = {(m.frame_id, bool(m.is_extended_frame)) for m in self.db.messages
@@ -93,7 +98,9 @@ class NodeBus:
         if next_due is not None:
             timeout_s = next_due if timeout_s is None else min(timeout_s, next_due)
         try:
-            msg = self.bus.recv(timeout_s)
+            msg = self._poll(timeout_s) if self.busy_poll_ns and timeout_s else None
+            if msg is None:
+                msg = self.bus.recv(self._after_poll(timeout_s))
         except can.CanOperationError as exc:
             raise BusUnavailableError(f"the CAN bus {self.bus.channel_info} went away mid-run: "
                                       f"receiving failed ({exc})") from exc
@@ -105,6 +112,21 @@ class NodeBus:
                 in self._own_ids):
             self.frame_log.write(msg)
         return self.parser.parse(msg, time.monotonic_ns())
+
+    def _poll(self, timeout_s: float) -> can.Message | None:
+        """A frame that arrives within ``busy_poll_ns`` (and ``timeout_s``), polled without
+        waiting; None when none did."""
+        end = time.monotonic_ns() + min(self.busy_poll_ns, int(timeout_s * 1e9))
+        while True:
+            msg = self.bus.recv(0.0)
+            if msg is not None or time.monotonic_ns() >= end:
+                return msg
+
+    def _after_poll(self, timeout_s: float | None) -> float | None:
+        """What is left of ``timeout_s`` for the blocking receive once the poll has run."""
+        if not self.busy_poll_ns or not timeout_s:
+            return timeout_s
+        return max(timeout_s - self.busy_poll_ns * 1e-9, 0.0)
 
     def recv_until(self, deadline_ns: int):
         """Yield accepted frames until the monotonic deadline."""

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from ..options import (CliError, add_bus_options, add_controller_options, add_log_option,
+from ..options import (CliError, add_bus_options, add_busy_poll_option, add_controller_options,
+                       add_log_option, busy_poll_us,
                        add_recording_options, add_secoc_options, bus_config, open_frame_log,
                        recorder_for, save_npz, secoc_config, write_json)
 
@@ -33,7 +34,8 @@ def cmd_ecu(args) -> int:
     settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s,
                            stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None,
                            realtime_backend="fatrop" if auto else None,
-                           realtime_priority=args.rt_priority)
+                           realtime_priority=args.rt_priority,
+                           lockstep_busy_poll_us=busy_poll_us(args))
     planner = MotionPlanner(controller.planner, controller.solver)
     injector = FaultInjector(faults, salt=2) if faults.any_frame_faults else None
     node_bus = NodeBus(open_bus(config), "ECU", faults=injector, secoc=secoc_config(args),
@@ -87,4 +89,5 @@ def add_parser(sub) -> None:
                      help="real time: the 1 kHz loop tries SCHED_FIFO with priority N, else "
                           "nice -5 (0: do not, normal priority)")
     add_controller_options(ecu)
+    add_busy_poll_option(ecu, "the ECU waits for the next state: ")
     ecu.set_defaults(func=cmd_ecu)

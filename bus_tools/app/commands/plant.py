@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from ..options import (CliError, add_bus_options, add_log_option, add_recording_options,
+from ..options import (CliError, add_bus_options, add_busy_poll_option, add_log_option,
+                       add_recording_options, busy_poll_us,
                        add_secoc_options, bus_config, kmh_at_obstacle, open_frame_log, recorder_for,
                        save_npz, secoc_config, write_json)
 
@@ -23,7 +24,7 @@ def cmd_plant(args) -> int:
     config = bus_config(args)
     settings = PlantSettings(
         mode=args.mode, until_s_m=args.until_s, wait_for_ecu_s=args.wait_for_ecu_s,
-        realtime_priority=args.rt_priority,
+        realtime_priority=args.rt_priority, lockstep_busy_poll_us=busy_poll_us(args),
         lockstep_resend_ms=50.0 if (faults.drop or faults.corrupt) else 0.0,
         stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "plant" else None)
     injector = FaultInjector(faults, salt=1) if faults.any_frame_faults else None
@@ -83,4 +84,5 @@ def add_parser(sub) -> None:
     plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
     plant.add_argument("--rt-priority", type=int, default=10,
                        help="real time: try SCHED_FIFO with this priority (0: do not)")
+    add_busy_poll_option(plant, "the plant's loop waits for the ECU's command: ")
     plant.set_defaults(func=cmd_plant)

@@ -8,7 +8,8 @@ from __future__ import annotations
 import os
 import sys
 
-from ..options import (CliError, add_bus_options, add_controller_options, add_log_option,
+from ..options import (CliError, add_bus_options, add_busy_poll_option, add_controller_options,
+                       add_log_option, busy_poll_us,
                        add_recording_options, add_secoc_options, bus_config, log_paths)
 from ..launcher import call_forwarding_interrupt, launch, self_command
 
@@ -17,6 +18,7 @@ def cmd_run(args) -> int:
     from bus_tools.host.netns import can_unshare, in_private_netns, private_netns_command
     from bus_tools.host.vcan import socketcan_available, vcan_ready
     log_paths(args)  # a bad --log is named now, not after the run
+    busy_poll_us(args)  # and a bad --busy-poll-us before any node starts
     interface_named = bool(args.interface or os.environ.get("CAN_INTERFACE") or
                            os.environ.get("CAN_CONFIG") or args.can_config)
     config = bus_config(args)
@@ -72,4 +74,5 @@ def add_parser(sub) -> None:
                           "(0: do not, normal priority)")
     add_secoc_options(run)
     add_controller_options(run)
+    add_busy_poll_option(run, "both nodes")
     run.set_defaults(func=cmd_run)
