@@ -425,7 +425,7 @@ def test_the_local_clusters_workers_start_without_the_trim_threshold_and_profile
 
 def test_dasks_info_lines_stay_quiet_whenever_dask_is_first_imported():
     # in a fresh process: importing distributed sets its loggers to INFO, after ours or not
-    code = ("import logging; from bus_tools.app.commands.sweep import quiet_dask_logging; "
+    code = ("import logging; from bus_tools.app.options import quiet_dask_logging; "
             "quiet_dask_logging(); import distributed.batched; "
             "print(logging.getLogger('distributed.batched').getEffectiveLevel())")
     proc = subprocess.run([PYTHON, "-c", code], capture_output=True, text=True, timeout=120)

@@ -180,3 +180,15 @@ def open_frame_log(args, config: dict):
 def kmh_at_obstacle(s: dict) -> str:
     v = s.get("v_at_obstacle_kmh")
     return "- (never reached)" if v is None else f"{v:.1f} km/h"
+
+
+DASK_LOGGERS = ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
+                "distributed.http.proxy", "distributed.worker")
+
+
+def quiet_dask_logging() -> None:
+    """Dask's loggers at WARNING: its INFO lines (a closed comm at the cluster's shutdown, say)
+    would bury the progress bar and break ``-q``."""
+    import distributed  # noqa: F401 - its import sets the levels of its loggers: ours come after
+    for name in DASK_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 def cmd_bench(args) -> int:
     from ..bench import run_bench
+    from ..options import quiet_dask_logging
+    if not args.debug:  # the sweep section's cluster would print its INFO lines
+        quiet_dask_logging()
     return run_bench(args)
 
 

@@ -2,23 +2,11 @@
 
 from __future__ import annotations
 
-import logging
 import sys
 import time
 from pathlib import Path
 
-from ..options import CliError
-
-DASK_LOGGERS = ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
-                "distributed.http.proxy", "distributed.worker")
-
-
-def quiet_dask_logging() -> None:
-    """Dask's loggers at WARNING: its INFO lines (a closed comm at the cluster's shutdown, say)
-    would bury the progress bar and break ``-q``."""
-    import distributed  # noqa: F401 - its import sets the levels of its loggers: ours come after
-    for name in DASK_LOGGERS:
-        logging.getLogger(name).setLevel(logging.WARNING)
+from ..options import CliError, quiet_dask_logging
 
 
 def cmd_sweep(args) -> int:
