@@ -118,6 +118,14 @@ def test_a_bad_busy_poll_time_is_named_before_anything_runs(command):
                 "expected 0 to 100000 microseconds")
 
 
+@pytest.mark.parametrize("command", [("ecu",), ("run",)])
+def test_the_friction_refusal_is_for_the_robust_controller_only(command):
+    check_error(moose(*command, "--robust-friction-excess", "0.01"),
+                "--robust-friction-excess: only with --controller robust")
+    check_error(moose(*command, "--controller", "robust", "--robust-friction-excess", "0"),
+                "--robust-friction-excess 0: expected a fraction of mu_hat")
+
+
 def test_debug_shows_the_traceback():
     proc = moose("--debug", "plant", "--scenario", "moose")
     assert proc.returncode != 0

@@ -545,3 +545,30 @@ def test_a_batch_half_written_by_a_killed_sweep_is_cleaned_up_at_the_end(tmp_pat
     table = resumed.finish([case.run_key for case in cases])
     assert table.num_rows == 2 and (tmp_path / RESULTS).exists()
     assert not (tmp_path / PARTS).exists()
+
+
+def test_the_robust_friction_excess_reaches_the_robust_runs_only():
+    from bus_tools.app.campaign.runner import _settings
+    axes = {"initial_speed_kmh": [80.0]}
+    plain = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                   "run": {"controller": ["paper", "robust"]}}))
+    refusing = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                      "run": {"controller": ["paper", "robust"],
+                                              "robust_friction_excess": 0.01}}))
+    paper, robust = refusing
+    assert paper.robust_friction_excess is None and robust.robust_friction_excess == 0.01
+    # the paper's run is the same run (its key, so --resume keeps it); robust's is another
+    assert paper.run_key == plain[0].run_key and robust.run_key != plain[1].run_key
+    assert robust.run_options()[-2:] == ["--robust-friction-excess", "0.01"]
+    assert "--robust-friction-excess" not in paper.run_options()
+    assert _settings(robust).robust_friction_excess == 0.01
+    assert _settings(plain[1]).robust_friction_excess is None
+
+
+def test_a_bad_robust_friction_excess_is_named():
+    with pytest.raises(SweepSpecError, match=r"run.robust_friction_excess: expected a fraction"):
+        parse_spec({"base": "straight", "run": {"controller": ["robust"],
+                                                "robust_friction_excess": -1.0}})
+    with pytest.raises(SweepSpecError, match=r"only for the robust controller"):
+        parse_spec({"base": "straight", "run": {"controller": ["paper"],
+                                                "robust_friction_excess": 0.01}})

@@ -330,12 +330,12 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
 
 def bench_sweep(repetitions: int, quick: bool) -> dict:
     """Sweep throughput on the paper's neighbourhood (the straight road, the paper's controller,
-    speeds, obstacle distances and edges around 90 km/h, 20 m and 1.3 m: 18 runs): runs per second one after another in
-    this process, then on the embedded local cluster with one worker per core (from the first
-    submission to the last result, the cluster's start, its shutdown and the outputs apart;
-    each worker builds its planner and plant model in its first run, as the sequential loop
-    did in its warm-up); and the
-    in-process closed loop's real-time factor (simulated over wall time)."""
+    speeds, obstacle distances and edges around 90 km/h, 20 m and 1.3 m: 18 runs): runs per
+    second one after another in this process, then on the embedded local cluster with one
+    worker per core (from the first submission to the last result, the cluster's start, its
+    shutdown and the outputs apart; each worker builds its planner and plant model in its first
+    run, as the sequential loop did in its warm-up); and the in-process closed loop's real-time
+    factor (simulated over wall time)."""
     import os
     import tempfile
     from bus_tools.app.campaign.engine import run_sweep
@@ -407,7 +407,8 @@ def format_bench(r: dict) -> str:
         f"machine: {r['machine']}",
         "",
         f"{'budget':38s} {'median':>10s} {'p99':>10s} {'max':>10s} {'target':>14s}",
-        f"{'planner ' + pl['backend'] + (' (jit)' if pl.get('jit') else '') + ' [ms/plan]':38s} {pl['solve_ms_median']:10.2f} "
+        f"{'planner ' + pl['backend'] + (' (jit)' if pl.get('jit') else '') + ' [ms/plan]':38s} "
+        f"{pl['solve_ms_median']:10.2f} "
         f"{pl['solve_ms_p99']:10.2f} {pl['solve_ms_max']:10.2f} {'<=5 / max<=20':>14s}",
         f"{'baseline Opti+IPOPT [ms/plan]':38s} {pl['baseline_solve_ms_median']:10.2f} "
         f"{'':10s} {pl['baseline_solve_ms_max']:10.2f}",

@@ -99,6 +99,26 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                         help="the ECU's friction estimate (default: the paper's 1.07); the "
                              "planner plans with it and the follower scales its tyre friction "
                              "by MU / 1.07")
+    parser.add_argument("--robust-friction-excess", type=float, metavar="F",
+                        help="with --controller robust: refuse plans that need more than "
+                             "(1 + F) mu_hat, e.g. 0.01 (default: off; docs/controller.md)")
+
+
+ROBUST_FRICTION_EXCESS_MAX = 10.0
+
+
+def robust_friction_excess(args) -> float | None:
+    """``--robust-friction-excess``, checked (None: not given)."""
+    value = args.robust_friction_excess
+    if value is None:
+        return None
+    if args.controller != "robust":
+        raise CliError(f"--robust-friction-excess: only with --controller robust (got "
+                       f"{args.controller})")
+    if not 0.0 < value <= ROBUST_FRICTION_EXCESS_MAX:
+        raise CliError(f"--robust-friction-excess {value:g}: expected a fraction of mu_hat in "
+                       f"(0, {ROBUST_FRICTION_EXCESS_MAX:g}]")
+    return value
 
 
 def controller_kinds() -> tuple[str, ...]:

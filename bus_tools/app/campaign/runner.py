@@ -82,7 +82,10 @@ def _settings(case: Case):
     from ecu.planner import SolverSettings
     from ecu.variants import controller_settings
     base = replace(ControllerSettings(), solver=SolverSettings(backend=case.planner_backend))
-    return controller_settings(case.controller, case.mu_hat, base)
+    settings = controller_settings(case.controller, case.mu_hat, base)
+    if case.robust_friction_excess is not None:
+        settings = replace(settings, robust_friction_excess=case.robust_friction_excess)
+    return settings
 
 
 def scenario_of(case: Case):

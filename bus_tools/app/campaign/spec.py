@@ -59,7 +59,7 @@ AXES: dict[str, str] = {
 """Every axis a sweep may name, with its meaning (the spec's keys, as written)."""
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
-RUN_KEYS = {"controller", "mode", "planner_backend", "faults"}
+RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "robust_friction_excess"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
 MAX_RUNS = 200_000
@@ -106,6 +106,8 @@ class SweepSpec:
     """The NLP back end (the paper's plain IPOPT by default)."""
     faults: str | None = None
     """Bus mode only: ``moose-hil run --faults`` for every run (seeded per run)."""
+    robust_friction_excess: float | None = None
+    """The ``robust`` runs' ``ControllerSettings.robust_friction_excess`` (None: off)."""
     search: Search | None = None
     """The boundary search, or None for the whole grid."""
     source: dict = field(default_factory=dict, compare=False)
@@ -136,6 +138,8 @@ class Case:
     """The ECU's friction estimate for this run."""
     planner_backend: str = "ipopt"
     faults: str | None = None
+    robust_friction_excess: float | None = None
+    """``robust`` runs only: refuse plans that need more than (1 + this) mu_hat (None: off)."""
     search_cell: int = -1
     """The search cell (-1: a grid run)."""
     search_step: int = -1
@@ -147,6 +151,8 @@ class Case:
                    "--planner-backend", self.planner_backend]
         if self.faults:
             options += ["--faults", f"{self.faults},seed={self.seed}"]
+        if self.robust_friction_excess is not None:
+            options += ["--robust-friction-excess", repr(self.robust_friction_excess)]
         return options
 
     @property
@@ -155,6 +161,8 @@ class Case:
         identity = {"values": self.values, "controller": self.controller, "mode": self.mode,
                     "seed": self.seed, "scenario": self.scenario_toml, "mu_hat": self.mu_hat,
                     "backend": self.planner_backend, "faults": self.faults}
+        if self.robust_friction_excess is not None:  # the keys of runs without it stay as they were
+            identity["robust_friction_excess"] = self.robust_friction_excess
         text = json.dumps(identity, sort_keys=True, default=repr)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -281,7 +289,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
 
     raw_run = data.get("run", {})
     controllers: tuple[str, ...] = ("paper",)
-    mode, backend, faults = "in-process", "ipopt", None
+    mode, backend, faults, friction_excess = "in-process", "ipopt", None, None
     if not isinstance(raw_run, dict):
         errors.append(f"{source}: run: expected a table [run], got {raw_run!r}")
         raw_run = {}
@@ -326,6 +334,17 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
             if "seed=" in faults:
                 errors.append(f"{source}: run.faults: no seed= here: each run's fault seed "
                               "comes from the sweep's seed")
+    if "robust_friction_excess" in raw_run:
+        friction_excess = raw_run["robust_friction_excess"]
+        if not _is_number(friction_excess) or not 0.0 < friction_excess <= 10.0:
+            errors.append(f"{source}: run.robust_friction_excess: expected a fraction of mu_hat "
+                          f"in (0, 10], got {friction_excess!r}")
+            friction_excess = None
+        elif "robust" not in controllers:
+            errors.append(f"{source}: run.robust_friction_excess: only for the robust "
+                          f"controller, and run.controller is {list(controllers)}")
+        else:
+            friction_excess = float(friction_excess)
 
     if base_scenario is not None and base_scenario.obstacle is None:
         for key in [*axes, *([search.axis] if search else [])]:
@@ -335,7 +354,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
         raise SweepSpecError("invalid sweep:\n  " + "\n  ".join(errors))
     spec = SweepSpec(name=name, base=base, base_scenario=base_scenario, seed=seed, axes=axes,
                      controllers=controllers, mode=mode, planner_backend=backend, faults=faults,
-                     search=search, source=data)
+                     robust_friction_excess=friction_excess, search=search, source=data)
     count = len(spec.cells()) * len(controllers)
     if count > MAX_RUNS:
         raise SweepSpecError(f"invalid sweep:\n  {source}: {count} cells x controllers, "
@@ -420,7 +439,9 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
     return Case(index=index, values=values, controller=controller, mode=spec.mode,
                 seed=spec.seed, base=spec.base, scenario_toml=scenario_to_toml(scenario, header),
                 mu_hat=mu_hat_for(values), planner_backend=spec.planner_backend,
-                faults=spec.faults, search_cell=search_cell, search_step=search_step)
+                faults=spec.faults, search_cell=search_cell, search_step=search_step,
+                robust_friction_excess=(spec.robust_friction_excess if controller == "robust"
+                                        else None))
 
 
 def grid_cases(spec: SweepSpec) -> list[Case]:
