@@ -83,3 +83,16 @@ def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
     assert all(plan.mu <= mu_limit for plan in robust.controller.plans)
     assert robust.summary["max_past_edge_m"] <= 2.0
     assert "stopped" in robust.summary["end_reason"] or "end_s" in robust.summary["end_reason"]
+
+
+def test_the_predictive_obstacle_changes_nothing_for_a_standing_moose():
+    # the edge moves by speed_mps times the time ahead: 0 for a standing moose, the same run
+    settings = replace(controller_settings("robust"), robust_friction_excess=0.01)
+    standing = scenario_from_dict({"name": "standing", "initial_speed_kmh": 90.0,
+                                   "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0,
+                                                "edge_m": 1.4}})
+    observed = run_closed_loop(standing, settings)
+    predicted = run_closed_loop(standing, replace(settings, predictive_obstacle=True))
+    for name in ("s", "e", "vx", "delta", "T_1"):
+        assert np.array_equal(observed.trace.column(name), predicted.trace.column(name)), name
+    assert observed.summary["v_at_obstacle_kmh"] == predicted.summary["v_at_obstacle_kmh"]

@@ -572,3 +572,20 @@ def test_a_bad_robust_friction_excess_is_named():
     with pytest.raises(SweepSpecError, match=r"only for the robust controller"):
         parse_spec({"base": "straight", "run": {"controller": ["paper"],
                                                 "robust_friction_excess": 0.01}})
+
+
+def test_the_predictive_obstacle_reaches_the_planning_runs_only():
+    from bus_tools.app.campaign.runner import _settings
+    axes = {"initial_speed_kmh": [80.0]}
+    run = {"controller": ["paper", "robust", "aeb"]}
+    plain = grid_cases(parse_spec({"base": "moving", "axes": axes, "run": run}))
+    predicting = grid_cases(parse_spec({"base": "moving", "axes": axes,
+                                        "run": {**run, "predictive_obstacle": True}}))
+    assert [c.predictive_obstacle for c in predicting] == [True, True, False]
+    assert [c.run_key == p.run_key for c, p in zip(predicting, plain)] == [False, False, True]
+    assert "--predictive-obstacle" in predicting[0].run_options()
+    assert "--predictive-obstacle" not in plain[0].run_options()
+    assert _settings(predicting[1]).predictive_obstacle and \
+        not _settings(plain[1]).predictive_obstacle
+    with pytest.raises(SweepSpecError, match=r"run.predictive_obstacle: expected true or false"):
+        parse_spec({"base": "moving", "run": {"predictive_obstacle": "yes"}})

@@ -85,6 +85,8 @@ def _settings(case: Case):
     settings = controller_settings(case.controller, case.mu_hat, base)
     if case.robust_friction_excess is not None:
         settings = replace(settings, robust_friction_excess=case.robust_friction_excess)
+    if case.predictive_obstacle:
+        settings = replace(settings, predictive_obstacle=True)
     return settings
 
 

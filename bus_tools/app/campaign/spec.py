@@ -59,7 +59,8 @@ AXES: dict[str, str] = {
 """Every axis a sweep may name, with its meaning (the spec's keys, as written)."""
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
-RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "robust_friction_excess"}
+RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "robust_friction_excess",
+            "predictive_obstacle"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
 MAX_RUNS = 200_000
@@ -108,6 +109,9 @@ class SweepSpec:
     """Bus mode only: ``moose-hil run --faults`` for every run (seeded per run)."""
     robust_friction_excess: float | None = None
     """The ``robust`` runs' ``ControllerSettings.robust_friction_excess`` (None: off)."""
+    predictive_obstacle: bool = False
+    """The planning runs (``paper``, ``robust``) plan with the obstacle edge where it will be
+    (``ControllerSettings.predictive_obstacle``; the same runs for a standing obstacle)."""
     search: Search | None = None
     """The boundary search, or None for the whole grid."""
     source: dict = field(default_factory=dict, compare=False)
@@ -140,6 +144,8 @@ class Case:
     faults: str | None = None
     robust_friction_excess: float | None = None
     """``robust`` runs only: refuse plans that need more than (1 + this) mu_hat (None: off)."""
+    predictive_obstacle: bool = False
+    """Plan with the obstacle edge where it will be (``--predictive-obstacle``)."""
     search_cell: int = -1
     """The search cell (-1: a grid run)."""
     search_step: int = -1
@@ -153,6 +159,8 @@ class Case:
             options += ["--faults", f"{self.faults},seed={self.seed}"]
         if self.robust_friction_excess is not None:
             options += ["--robust-friction-excess", repr(self.robust_friction_excess)]
+        if self.predictive_obstacle:
+            options.append("--predictive-obstacle")
         return options
 
     @property
@@ -161,8 +169,11 @@ class Case:
         identity = {"values": self.values, "controller": self.controller, "mode": self.mode,
                     "seed": self.seed, "scenario": self.scenario_toml, "mu_hat": self.mu_hat,
                     "backend": self.planner_backend, "faults": self.faults}
-        if self.robust_friction_excess is not None:  # the keys of runs without it stay as they were
+        # the keys of runs without these stay as they were
+        if self.robust_friction_excess is not None:
             identity["robust_friction_excess"] = self.robust_friction_excess
+        if self.predictive_obstacle:
+            identity["predictive_obstacle"] = True
         text = json.dumps(identity, sort_keys=True, default=repr)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -290,6 +301,11 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
     raw_run = data.get("run", {})
     controllers: tuple[str, ...] = ("paper",)
     mode, backend, faults, friction_excess = "in-process", "ipopt", None, None
+    predictive = raw_run.get("predictive_obstacle", False) if isinstance(raw_run, dict) else False
+    if not isinstance(predictive, bool):
+        errors.append(f"{source}: run.predictive_obstacle: expected true or false, got "
+                      f"{predictive!r}")
+        predictive = False
     if not isinstance(raw_run, dict):
         errors.append(f"{source}: run: expected a table [run], got {raw_run!r}")
         raw_run = {}
@@ -354,7 +370,8 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
         raise SweepSpecError("invalid sweep:\n  " + "\n  ".join(errors))
     spec = SweepSpec(name=name, base=base, base_scenario=base_scenario, seed=seed, axes=axes,
                      controllers=controllers, mode=mode, planner_backend=backend, faults=faults,
-                     robust_friction_excess=friction_excess, search=search, source=data)
+                     robust_friction_excess=friction_excess, predictive_obstacle=predictive,
+                     search=search, source=data)
     count = len(spec.cells()) * len(controllers)
     if count > MAX_RUNS:
         raise SweepSpecError(f"invalid sweep:\n  {source}: {count} cells x controllers, "
@@ -441,7 +458,8 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
                 mu_hat=mu_hat_for(values), planner_backend=spec.planner_backend,
                 faults=spec.faults, search_cell=search_cell, search_step=search_step,
                 robust_friction_excess=(spec.robust_friction_excess if controller == "robust"
-                                        else None))
+                                        else None),
+                predictive_obstacle=spec.predictive_obstacle and controller != "aeb")
 
 
 def grid_cases(spec: SweepSpec) -> list[Case]:
