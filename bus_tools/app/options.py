@@ -50,10 +50,11 @@ BUSY_POLL_MAX_US = 100_000.0
 
 
 def add_busy_poll_option(parser: argparse.ArgumentParser, who: str) -> None:
+    """``--busy-poll-us``; ``who`` polls for what (the sentence's subject and verb)."""
     parser.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
-                        help=f"lockstep: {who} poll the bus for the answer for up to US "
-                             "microseconds before blocking (0, the default: block at once). "
-                             "About twice as fast on a VM; takes a core while polling: only "
+                        help=f"lockstep: {who} for up to US microseconds before blocking (0, "
+                             "the default: block at once). About 1.4x faster lockstep on a VM "
+                             "(the README's benchmarks); takes a core while polling: only "
                              "when each node has a core of its own")
 
 
@@ -104,11 +105,9 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                              "(1 + F) mu_hat, e.g. 0.01 (default: off; docs/controller.md)")
 
 
-ROBUST_FRICTION_EXCESS_MAX = 10.0
-
-
 def robust_friction_excess(args) -> float | None:
     """``--robust-friction-excess``, checked (None: not given)."""
+    from ecu.variants import ROBUST_FRICTION_EXCESS_MAX
     value = args.robust_friction_excess
     if value is None:
         return None

@@ -70,7 +70,6 @@ def dask_setup(worker=None) -> None:
     runs."""
     from ecu.controller import ControllerSettings
     from ecu.follower import prepare
-    relax_trim_threshold()
     _plant_model().prepare()
     _planner(ControllerSettings())
     prepare(ControllerSettings().follower)
@@ -81,12 +80,11 @@ def _settings(case: Case):
     from ecu.controller import ControllerSettings
     from ecu.planner import SolverSettings
     from ecu.variants import controller_settings
-    base = replace(ControllerSettings(), solver=SolverSettings(backend=case.planner_backend))
+    base = replace(ControllerSettings(), solver=SolverSettings(backend=case.planner_backend),
+                   predictive_obstacle=case.predictive_obstacle)
     settings = controller_settings(case.controller, case.mu_hat, base)
     if case.robust_friction_excess is not None:
         settings = replace(settings, robust_friction_excess=case.robust_friction_excess)
-    if case.predictive_obstacle:
-        settings = replace(settings, predictive_obstacle=True)
     return settings
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ecu.planner import PlannerParams
-from ecu.variants import CONTROLLER_KINDS
+from ecu.variants import CONTROLLER_KINDS, ROBUST_FRICTION_EXCESS_MAX
 from plant.scenario import (BUILTIN_SCENARIOS, Scenario, ScenarioError,
                             load_scenario, scenario_from_dict, scenario_to_toml)
 
@@ -301,14 +301,14 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
     raw_run = data.get("run", {})
     controllers: tuple[str, ...] = ("paper",)
     mode, backend, faults, friction_excess = "in-process", "ipopt", None, None
-    predictive = raw_run.get("predictive_obstacle", False) if isinstance(raw_run, dict) else False
+    if not isinstance(raw_run, dict):
+        errors.append(f"{source}: run: expected a table [run], got {raw_run!r}")
+        raw_run = {}
+    predictive = raw_run.get("predictive_obstacle", False)
     if not isinstance(predictive, bool):
         errors.append(f"{source}: run.predictive_obstacle: expected true or false, got "
                       f"{predictive!r}")
         predictive = False
-    if not isinstance(raw_run, dict):
-        errors.append(f"{source}: run: expected a table [run], got {raw_run!r}")
-        raw_run = {}
     for key in sorted(set(raw_run) - RUN_KEYS):
         errors.append(f"{source}: run: unknown key {key!r} (expected one of {sorted(RUN_KEYS)})")
     if "controller" in raw_run:
@@ -352,9 +352,10 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
                               "comes from the sweep's seed")
     if "robust_friction_excess" in raw_run:
         friction_excess = raw_run["robust_friction_excess"]
-        if not _is_number(friction_excess) or not 0.0 < friction_excess <= 10.0:
+        if not _is_number(friction_excess) or \
+                not 0.0 < friction_excess <= ROBUST_FRICTION_EXCESS_MAX:
             errors.append(f"{source}: run.robust_friction_excess: expected a fraction of mu_hat "
-                          f"in (0, 10], got {friction_excess!r}")
+                          f"in (0, {ROBUST_FRICTION_EXCESS_MAX:g}], got {friction_excess!r}")
             friction_excess = None
         elif "robust" not in controllers:
             errors.append(f"{source}: run.robust_friction_excess: only for the robust "

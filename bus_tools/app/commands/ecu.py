@@ -94,5 +94,5 @@ def add_parser(sub) -> None:
                      help="real time: the 1 kHz loop tries SCHED_FIFO with priority N, else "
                           "nice -5 (0: do not, normal priority)")
     add_controller_options(ecu)
-    add_busy_poll_option(ecu, "the ECU waits for the next state: ")
+    add_busy_poll_option(ecu, "the ECU polls the bus for the next state")
     ecu.set_defaults(func=cmd_ecu)

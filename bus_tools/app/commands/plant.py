@@ -84,5 +84,5 @@ def add_parser(sub) -> None:
     plant.add_argument("--wait-for-ecu-s", type=float, default=120.0)
     plant.add_argument("--rt-priority", type=int, default=10,
                        help="real time: try SCHED_FIFO with this priority (0: do not)")
-    add_busy_poll_option(plant, "the plant's loop waits for the ECU's command: ")
+    add_busy_poll_option(plant, "the plant polls the bus for the ECU's command")
     plant.set_defaults(func=cmd_plant)

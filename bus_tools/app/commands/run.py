@@ -75,5 +75,5 @@ def add_parser(sub) -> None:
                           "(0: do not, normal priority)")
     add_secoc_options(run)
     add_controller_options(run)
-    add_busy_poll_option(run, "both nodes")
+    add_busy_poll_option(run, "both nodes poll the bus for the other's answer")
     run.set_defaults(func=cmd_run)
