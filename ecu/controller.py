@@ -31,7 +31,7 @@ from .follower import FollowerOutput, FollowerParams, FollowerState, Measurement
 from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan,
                       predict_start_state)
 from .safety import (FallbackParams, PlanMonitorParams, fallback_reference, plan_departure,
-                     velocity_angle, violation_beyond_start)
+                     reference_blocked, velocity_angle, violation_beyond_start)
 from .schedule import Outcome, PlanSlot, ReplanSchedule
 
 log = logging.getLogger(__name__)
@@ -72,25 +72,30 @@ class ControllerSettings:
     the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
     deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
     plan timing is simulated (not ``ExecutionSettings.deadline``), the first plan starts at
-    detection from the measured state instead of after 2 m of straight braking (and, with
-    ``robust_friction_excess``, no plan that needs more friction than mu_hat)."""
+    detection from the measured state instead of after 2 m of straight braking."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the
     limit, gamma_T mux g (38d), counts (measured: the straight-line braking from 70 km/h stops
     0.76 m, 39 ms, later than that deceleration alone says)."""
-    robust_friction_excess: float | None = None
-    """``robust`` only, off by default: refuse a solved plan whose friction slack mu of (11)
-    exceeds mu_hat by more than this fraction of it (0.01: 1 %), a plan that asks for friction
-    the car does not have. The previous plan stays in use, as for a failed plan (with the
-    safety net, the fallback once the car leaves that one). None: such plans are used, as in
-    ``paper``, where the penalty c_mu (11) alone decides. Measured with 0.01 against robust
-    without it (docs/controller.md, the controller variants): far fewer runs more than 2 m
-    past an edge, but more collisions with a moose that walks."""
+    friction_excess: float | None = 0.01
+    """With ``safety_net``, beyond the paper (``paper`` and ``robust``): a new plan whose
+    friction mu (11) exceeds mu_hat by more than this fraction of it (0.01: 1 %) asks for
+    friction the ECU does not believe the car has (the paper: mu tells whether a plan is
+    feasible for the vehicle). It is refused, a ``friction_refused`` event, as long as the
+    reference in use still clears the road and the obstacle as known now
+    (``safety.reference_blocked``); the previous plan stays in use, as for a failed plan. When
+    that reference is blocked (the straight braking of detection that cannot stop short of
+    the obstacle, a plan made for where a walking moose was), the plan is taken: asking too
+    much friction beats driving into the moose. None: every solved plan is used, as in the
+    paper. The paper's four runs need at most 1.000004 mu_hat: unchanged. Measured on the
+    goals grid (docs/controller.md, the safety net): runs more than 2 m past an edge 34 -> 2
+    for ``paper``."""
     safety_net: bool = True
-    """``paper`` only, beyond the paper (``ecu/safety.py``): a solved plan is used only while
-    the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked every step
-    and when the plan becomes active); without one (dropped, or past the end of the last
+    """``paper`` and ``robust``, beyond the paper (``ecu/safety.py``): a solved plan is used
+    only while the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked
+    every step and when the plan becomes active) and only if it needs no more friction than
+    the car has (``friction_excess``); without one (dropped, or past the end of the last
     plan) the follower gets the fallback's reference, which brakes at the friction limit and
     steers to hold the road until a new plan that the car is on becomes active, or the car
     stops. The paper's four runs never leave their plans: unchanged. False: the paper's
@@ -140,7 +145,7 @@ class SafetyEvent:
     kind: str
     """``plan_left`` (the car left the active plan), ``not_on_new_plan`` (a new plan refused
     at its start), ``friction_refused`` (a new plan refused for the friction it needs,
-    ``robust_friction_excess``), ``past_last_plan`` (past the end of the last plan),
+    ``friction_excess``), ``past_last_plan`` (past the end of the last plan),
     ``off_road`` (off the road while braking along the path), ``plan_resumed``."""
     plan_id: int
     reason: str
@@ -269,10 +274,8 @@ class Controller:
         self._last_solved = plan if usable else self._last_solved
         if usable and plan.best_effort:
             usable = self._best_effort_acceptable(plan)
-        if usable and self.settings.kind == "robust":
-            usable = self._friction_available(plan)
         if usable and self.settings.safety_net:
-            usable = self._car_on_new_plan(plan)
+            usable = self._friction_available(plan) and self._car_on_new_plan(plan)
         if usable:
             self.active = plan
             # when the car would have been at the plan's start on the plan's schedule (7):
@@ -317,12 +320,23 @@ class Controller:
         return policy != "none"
 
     def _friction_available(self, plan: Plan) -> bool:
-        """``robust_friction_excess``: a plan that needs more friction than mu_hat allows is
-        refused (a ``friction_refused`` safety event)."""
-        excess = self.settings.robust_friction_excess
+        """``friction_excess``: a plan that needs more friction than mu_hat allows is refused
+        (a ``friction_refused`` safety event) while the reference in use still clears the
+        road and the obstacle as known now."""
+        excess = self.settings.friction_excess
         mu_hat = self.settings.planner.mu_hat
         if excess is None or plan.mu <= mu_hat * (1.0 + excess):
             return True
+        reference = self.active
+        if reference is not None and self.road is not None:
+            time_s, s, e = self._now[0], self._now[1], self._now[2]
+            _, emin, emax = drivable_bounds(self.road, self.obstacle, reference.s_nodes, time_s)
+            if reference_blocked(reference, emin, emax, s, e,
+                                 self.settings.monitor.bound_tolerance_m):
+                log.info("plan %d needs mu %.3f > mu_hat %.3f, taken: the reference in use "
+                         "(plan %d) is blocked", plan.plan_id, plan.mu, mu_hat,
+                         reference.plan_id)
+                return True
         self._safety_event("friction_refused", plan.plan_id,
                            f"the plan needs mu {plan.mu:.3f} > mu_hat {mu_hat:.3f} "
                            f"(+{100 * excess:g} %)")

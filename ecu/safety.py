@@ -7,6 +7,9 @@ Pure functions of the measured state, the plan and the road; time is an argument
   angle of the velocity to the path, as in (8)), speed and the time since the plan became
   active are compared with the plan at the car's s; a car that stops advancing in s falls
   behind the plan's schedule (7) and so leaves it too.
+- ``reference_blocked``: whether the reference in use still clears the road and the
+  obstacle as known now (``ControllerSettings.friction_excess`` refuses a plan that needs more
+  friction than mu_hat only while it does).
 - ``fallback_reference``: without a valid plan the follower gets a reference that
   brakes at the friction limit while steering to hold the road: the direction of the
   acceleration is chosen like (20)-(21), with a lateral part from a law on sigma and e that
@@ -70,6 +73,18 @@ def violation_beyond_start(plan: Plan) -> float:
         return 0.0
     outside = np.maximum(plan.emin - plan.e, plan.e - plan.emax)[2:]
     return float(max(np.max(outside, initial=0.0), 0.0))
+
+
+def reference_blocked(plan: Plan, emin_now: np.ndarray, emax_now: np.ndarray, s: float,
+                      e: float, tolerance_m: float) -> bool:
+    """Whether the reference in use, ``plan``, leaves the drivable area (12c) as known now
+    (``emin_now``, ``emax_now`` at its nodes) ahead of the car at ``s`` while the car still
+    moves on it: a plan made for an obstacle edge that has since moved, or the straight
+    braking of detection (plan 0: along the path at the car's ``e``) that does not stop short
+    of the obstacle."""
+    path = np.full(len(plan.s_nodes), e) if plan.plan_id <= 0 else plan.e
+    outside = np.maximum(emin_now - path, path - emax_now) > tolerance_m
+    return bool(np.any(outside & (plan.s_nodes >= s) & (plan.w > 0.0)))
 
 
 def plan_departure(params: PlanMonitorParams, plan: Plan, s: float, e: float, sigma: float,

@@ -25,10 +25,10 @@ if TYPE_CHECKING:  # the CLI reads CONTROLLER_KINDS without loading casadi
     from .controller import ControllerSettings
 
 CONTROLLER_KINDS = ("paper", "aeb", "robust")
-ROBUST_FRICTION_EXCESS_MAX = 10.0
-"""The largest ``ControllerSettings.robust_friction_excess`` a command line or sweep accepts (a
-fraction of mu_hat; above 0)."""
 """Every value of ``--controller`` and of the sweep's ``[run] controller``."""
+FRICTION_EXCESS_MAX = 10.0
+"""The largest ``ControllerSettings.friction_excess`` a command line or sweep accepts (a
+fraction of mu_hat; above 0)."""
 
 
 class VariantError(ValueError):

@@ -119,11 +119,13 @@ def test_a_bad_busy_poll_time_is_named_before_anything_runs(command):
 
 
 @pytest.mark.parametrize("command", [("ecu",), ("run",)])
-def test_the_friction_refusal_is_for_the_robust_controller_only(command):
-    check_error(moose(*command, "--robust-friction-excess", "0.01"),
-                "--robust-friction-excess: only with --controller robust")
-    check_error(moose(*command, "--controller", "robust", "--robust-friction-excess", "0"),
-                "--robust-friction-excess 0: expected a fraction of mu_hat")
+def test_the_friction_refusal_is_for_the_planning_controllers_only(command):
+    check_error(moose(*command, "--controller", "aeb", "--friction-excess", "0.01"),
+                "--friction-excess: only with --controller paper or robust")
+    check_error(moose(*command, "--friction-excess", "0"),
+                "--friction-excess 0: expected off or a fraction of mu_hat")
+    check_error(moose(*command, "--controller", "robust", "--friction-excess", "some"),
+                "--friction-excess some: expected off or a fraction of mu_hat")
 
 
 def test_debug_shows_the_traceback():

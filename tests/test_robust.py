@@ -66,14 +66,14 @@ def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
                                "road_half_width_m": 3.0, "end_s_m": 50.0,
                                "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.005}],
                                "obstacle": {"from_s_m": 16.0, "to_s_m": 18.0, "edge_m": 1.6}})
-    without_settings = controller_settings("robust")
-    assert without_settings.robust_friction_excess is None  # off by default
-    robust_settings = replace(without_settings, robust_friction_excess=0.01)
+    robust_settings = controller_settings("robust")
+    assert robust_settings.friction_excess == 0.01  # on by default
+    without_settings = replace(robust_settings, friction_excess=None)
     mu_limit = robust_settings.planner.mu_hat * 1.01
-    paper = run_closed_loop(cell, controller_settings("paper"))
+    paper = run_closed_loop(cell, replace(controller_settings("paper"), friction_excess=None))
     robust = run_closed_loop(cell, robust_settings)
     without = run_closed_loop(cell, without_settings)
-    # the paper's controller flies such plans, and so does robust without the refusal
+    # the paper's planner and follower fly such plans, and so does robust without the refusal
     assert any(plan.mu > mu_limit for plan in paper.controller.plans)
     assert any(plan.mu > mu_limit for plan in without.controller.plans)
     assert paper.summary["max_past_edge_m"] > 2.0 and without.summary["max_past_edge_m"] > 2.0
@@ -87,7 +87,7 @@ def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
 
 def test_the_predictive_obstacle_changes_nothing_for_a_standing_moose():
     # the edge moves by speed_mps times the time ahead: 0 for a standing moose, the same run
-    settings = replace(controller_settings("robust"), robust_friction_excess=0.01)
+    settings = controller_settings("robust")
     standing = scenario_from_dict({"name": "standing", "initial_speed_kmh": 90.0,
                                    "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0,
                                                 "edge_m": 1.4}})

@@ -11,9 +11,9 @@ import pytest
 
 from bus_tools.app.closed_loop import run_closed_loop
 from ecu.controller import Controller, ControllerSettings
-from ecu.planner import MotionPlanner, Plan, PlannerParams, SolverSettings
+from ecu.planner import MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan
 from ecu.safety import (FallbackParams, PlanMonitorParams, fallback_reference, fallback_target,
-                        plan_departure)
+                        plan_departure, reference_blocked)
 from plant.judge import Judge
 from plant.scenario import BUILTIN_SCENARIOS, CurvatureSegment, Obstacle, Scenario
 
@@ -35,15 +35,42 @@ def straight_plan(v0: float = 20.0, e0: float = 0.0, start_s: float = 10.0) -> P
                 emax=np.full(n + 1, 2.5), kappa=np.zeros(n + 1))
 
 
-def case(speed_kmh, obstacle_from_m, edge_m, kappa, half_width_m) -> Scenario:
-    """A cell of the grid144 sweep: constant curvature, a standing obstacle 2 m long."""
+def case(speed_kmh, obstacle_from_m, edge_m, kappa, half_width_m, moose_speed_mps=0.0
+         ) -> Scenario:
+    """A cell of the grid144 or goals sweep: constant curvature, an obstacle 2 m long."""
     return Scenario(f"v{speed_kmh:g}-d{obstacle_from_m:g}-e{edge_m:g}-k{kappa:g}-w{half_width_m:g}",
                     initial_speed_kmh=speed_kmh, road_half_width_m=half_width_m,
                     curvature=(CurvatureSegment(0.0, kappa),),
-                    obstacle=Obstacle(obstacle_from_m, obstacle_from_m + 2.0, edge_m, 0.0))
+                    obstacle=Obstacle(obstacle_from_m, obstacle_from_m + 2.0, edge_m,
+                                      moose_speed_mps))
 
 
 # -- the monitor ---------------------------------------------------------------------------------
+def test_a_plan_clear_of_the_obstacle_as_known_now_is_not_blocked():
+    plan = straight_plan(e0=2.0)  # at e = 2 m, from s = 10 m
+    emin, emax = np.full(len(plan.s_nodes), -2.5), np.full(len(plan.s_nodes), 2.5)
+    in_span = (plan.s_nodes >= 20.0) & (plan.s_nodes <= 22.0)
+    assert not reference_blocked(plan, np.where(in_span, 1.6, emin), emax, 12.0, 2.0, 0.05)
+    # the edge has moved to 2.3 m since the plan was made: the plan now runs into it
+    assert reference_blocked(plan, np.where(in_span, 2.3, emin), emax, 12.0, 2.0, 0.05)
+    # behind the car the obstacle blocks nothing
+    assert not reference_blocked(plan, np.where(in_span, 2.3, emin), emax, 23.0, 2.0, 0.05)
+
+
+def test_straight_braking_is_blocked_only_if_it_reaches_the_obstacle_in_the_car_s_lane():
+    braking = braking_plan(10.0, 20.0, P)  # 20 m/s: stops after 19 m, at s = 29 m
+    assert braking.plan_id == 0
+    emin, emax = np.full(len(braking.s_nodes), -2.5), np.full(len(braking.s_nodes), 2.5)
+    def edge_from(from_s):
+        in_span = (braking.s_nodes >= from_s) & (braking.s_nodes <= from_s + 2.0)
+        return np.where(in_span, 1.6, emin)
+    # plan 0 runs along the path at the car's e, not at its own e = 0
+    assert reference_blocked(braking, edge_from(20.0), emax, 10.0, 0.0, 0.05)
+    assert not reference_blocked(braking, edge_from(20.0), emax, 10.0, 1.7, 0.05)
+    assert not reference_blocked(braking, edge_from(32.0), emax, 10.0, 0.0, 0.05)  # stopped
+
+
+
 def test_a_car_on_its_plan_is_on_it():
     plan = straight_plan()
     s = 12.0
@@ -177,9 +204,12 @@ def test_without_any_plan_the_fallback_holds_a_right_curve_and_stops():
 def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_away():
     """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m (the grid's runaway:
     followed a plan that needs mu 2.4 at 22 m, drove 186 m off the road on its tick limit).
-    Now the plan is dropped when the car leaves the road, the fallback brakes at the friction
-    limit and turns back, and the run ends stopped, less than 2 m past the edge."""
-    result = run_closed_loop(case(80.0, 16.0, 1.6, 0.0, 3.0))
+    With every solved plan taken (``friction_excess`` off), the plan is dropped when the car
+    leaves the road, the fallback brakes at the friction limit and turns back, and the run
+    ends stopped, less than 2 m past the edge. By default the plans that need more than mu_hat
+    are refused and the car keeps the road."""
+    cell = case(80.0, 16.0, 1.6, 0.0, 3.0)
+    result = run_closed_loop(cell, ControllerSettings(friction_excess=None))
     summary = result.summary
     events = result.controller.safety_events
     assert any(ev.kind == "plan_left" and "outside the drivable area" in ev.reason
@@ -188,6 +218,9 @@ def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_
     assert summary["sim_time_s"] < 8.0
     assert 0.0 < summary["max_past_edge_m"] < 2.0
     assert summary["off_road_distance_m"] < 25.0
+    default = run_closed_loop(cell, keep_trace=False).summary
+    assert default["safety"]["plans_refused"] > 0
+    assert not default["off_road"] and default["end_reason"].startswith("nearly stopped")
 
 
 @pytest.mark.slow
@@ -214,12 +247,47 @@ def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
     ((80.0, 16.0, 1.6, 0.0, 3.0), 2.0),     # the grid's runaway: 186 m off the road
     ((70.0, 16.0, 1.6, 0.005, 2.5), 2.0),   # the grid's curve: left the road by 5 m
     ((80.0, 24.0, 1.3, -0.005, 3.0), 0.0),  # the hand-over's braking along the path: 3.7 m
-    ((90.0, 16.0, 1.6, -0.005, 3.0), 4.0),  # hits the moose at 76 km/h: was 21 m off at 50 m
+    ((90.0, 16.0, 1.6, -0.005, 3.0), 2.0),  # hits the moose: was 21 m off at 50 m, then 3.9 m
 ])
 @pytest.mark.slow
 def test_no_run_ends_on_its_tick_limit_or_far_off_the_road(cell, past_edge_m):
-    """The grid's worst cells end stopped. Past the edge by less than 2 m, unless the car hit
-    the moose (at 76 km/h, for the last: no controller avoids that one)."""
+    """The grid's worst cells end stopped, less than 2 m past the edge (the last hits the
+    moose: no controller avoids that one; before the friction refusal it ended 3.9 m past)."""
     summary = run_closed_loop(case(*cell), max_ticks=20_000).summary
     assert summary["end_reason"].startswith("nearly stopped")
     assert summary["max_past_edge_m"] <= past_edge_m
+
+
+@pytest.mark.slow
+def test_the_paper_refuses_plans_that_need_far_more_friction_and_keeps_near_the_road():
+    """110 km/h, the moose 18 m ahead blocking e < 1.8 m, a right curve, half width 3.5 m (a
+    cell of examples/sweeps/goals.toml, no controller passes it): plain IPOPT solves plans
+    that need mu 1.4-6.1, and a car that follows them ends 7.6 m past the edge. Refused
+    (``friction_excess``, the default), the car keeps the plans it can fly and the fallback,
+    and stays near the road."""
+    cell = case(110.0, 18.0, 1.8, -0.006, 3.5)
+    mu_limit = P.mu_hat * (1.0 + ControllerSettings().friction_excess)
+    refusing = run_closed_loop(cell, keep_trace=False)
+    flying = run_closed_loop(cell, ControllerSettings(friction_excess=None), keep_trace=False)
+    assert any(plan.mu > mu_limit for plan in flying.controller.plans)
+    assert flying.summary["max_past_edge_m"] > 2.0
+    refused = [ev for ev in refusing.controller.safety_events if ev.kind == "friction_refused"]
+    assert refused and refusing.summary["safety"]["plans_refused"] >= len(refused)
+    assert all(plan.mu <= mu_limit for plan in refusing.controller.plans)
+    assert refusing.summary["max_past_edge_m"] < 1.0
+
+
+@pytest.mark.slow
+def test_a_plan_that_needs_more_friction_is_taken_where_the_braking_in_use_hits_the_moose():
+    """90 km/h, a moose 18 m ahead walking off the road, a left curve: the first plan needs mu
+    1.13 (more than mu_hat, less than the car's 1.19). Refused, the straight braking of
+    detection would stay in use and hit the moose, and every later plan would need more:
+    taken, the car passes the moose and the later plans need mu_hat."""
+    result = run_closed_loop(case(90.0, 18.0, 1.0, 0.006, 2.5, moose_speed_mps=1.0),
+                             keep_trace=False)
+    mu_limit = P.mu_hat * (1.0 + ControllerSettings().friction_excess)
+    first = result.controller.first_plan
+    assert first.plan_id == 1 and first.mu > mu_limit
+    assert not any(ev.kind == "friction_refused" and ev.plan_id == 1
+                   for ev in result.controller.safety_events)
+    assert not result.summary["collision"] and not result.summary["off_road"]

@@ -547,31 +547,38 @@ def test_a_batch_half_written_by_a_killed_sweep_is_cleaned_up_at_the_end(tmp_pat
     assert not (tmp_path / PARTS).exists()
 
 
-def test_the_robust_friction_excess_reaches_the_robust_runs_only():
+@pytest.mark.parametrize("value, settings_value", [(0.05, 0.05), ("off", None)])
+def test_the_friction_excess_reaches_the_planning_runs_only(value, settings_value):
     from bus_tools.app.campaign.runner import _settings
+    from ecu.controller import ControllerSettings
     axes = {"initial_speed_kmh": [80.0]}
-    plain = grid_cases(parse_spec({"base": "straight", "axes": axes,
-                                   "run": {"controller": ["paper", "robust"]}}))
-    refusing = grid_cases(parse_spec({"base": "straight", "axes": axes,
-                                      "run": {"controller": ["paper", "robust"],
-                                              "robust_friction_excess": 0.01}}))
-    paper, robust = refusing
-    assert paper.robust_friction_excess is None and robust.robust_friction_excess == 0.01
-    # the paper's run is the same run (its key, so --resume keeps it); robust's is another
-    assert paper.run_key == plain[0].run_key and robust.run_key != plain[1].run_key
-    assert robust.run_options()[-2:] == ["--robust-friction-excess", "0.01"]
-    assert "--robust-friction-excess" not in paper.run_options()
-    assert _settings(robust).robust_friction_excess == 0.01
-    assert _settings(plain[1]).robust_friction_excess is None
+    run = {"controller": ["paper", "robust", "aeb"]}
+    plain = grid_cases(parse_spec({"base": "straight", "axes": axes, "run": run}))
+    given = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                   "run": {**run, "friction_excess": value}}))
+    paper, robust, aeb = given
+    assert paper.friction_excess == robust.friction_excess == value
+    assert aeb.friction_excess is None
+    # the planning runs are other runs (their keys); aeb's is the same run (--resume keeps it)
+    assert paper.run_key != plain[0].run_key and robust.run_key != plain[1].run_key
+    assert aeb.run_key == plain[2].run_key
+    assert robust.run_options()[-2:] == ["--friction-excess", str(value)]
+    assert "--friction-excess" not in aeb.run_options()
+    assert _settings(paper).friction_excess == _settings(robust).friction_excess == \
+        settings_value
+    default = ControllerSettings().friction_excess
+    assert _settings(plain[0]).friction_excess == _settings(plain[1]).friction_excess == default
 
 
-def test_a_bad_robust_friction_excess_is_named():
-    with pytest.raises(SweepSpecError, match=r"run.robust_friction_excess: expected a fraction"):
-        parse_spec({"base": "straight", "run": {"controller": ["robust"],
-                                                "robust_friction_excess": -1.0}})
-    with pytest.raises(SweepSpecError, match=r"only for the robust controller"):
-        parse_spec({"base": "straight", "run": {"controller": ["paper"],
-                                                "robust_friction_excess": 0.01}})
+def test_a_bad_friction_excess_is_named():
+    for bad in (-1.0, 0.0, "on", True):
+        with pytest.raises(SweepSpecError,
+                           match=r"run.friction_excess: expected \"off\" or a fraction"):
+            parse_spec({"base": "straight", "run": {"controller": ["robust"],
+                                                    "friction_excess": bad}})
+    with pytest.raises(SweepSpecError, match=r"only for the planning controllers"):
+        parse_spec({"base": "straight", "run": {"controller": ["aeb"],
+                                                "friction_excess": 0.01}})
 
 
 def test_the_predictive_obstacle_reaches_the_planning_runs_only():

@@ -110,8 +110,8 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
         ecu_cmd += ["--controller", args.controller]
         if args.mu_hat is not None:
             ecu_cmd += ["--mu-hat", repr(args.mu_hat)]
-        if args.robust_friction_excess is not None:
-            ecu_cmd += ["--robust-friction-excess", repr(args.robust_friction_excess)]
+        if args.friction_excess is not None:
+            ecu_cmd += ["--friction-excess", args.friction_excess]
         procs["ecu"] = subprocess.Popen(ecu_cmd, env=env)
         plant_cmd = [*self_command(), *debug, "plant", *bus_args, *secoc_args, *rt_args,
                      "--scenario", args.scenario,
@@ -157,7 +157,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
     if ecu is not None:
         run.ecu = {"end_reason": ecu.get("end_reason"), "safe_state": ecu.get("safe_state"),
                    "controller": ecu.get("controller"), "mu_hat": ecu.get("mu_hat"),
-                   "robust_friction_excess": ecu.get("robust_friction_excess"),
+                   "friction_excess": ecu.get("friction_excess"),
                    "planner_backend": ecu.get("planner_backend"),
                    "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
                    "rejected_by_reason": ecu.get("rejected_by_reason")}

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import uuid
 from pathlib import Path
@@ -100,24 +101,32 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                         help="the ECU's friction estimate (default: the paper's 1.07); the "
                              "planner plans with it and the follower scales its tyre friction "
                              "by MU / 1.07")
-    parser.add_argument("--robust-friction-excess", type=float, metavar="F",
-                        help="with --controller robust: refuse plans that need more than "
-                             "(1 + F) mu_hat, e.g. 0.01 (default: off; docs/controller.md)")
+    parser.add_argument("--friction-excess", metavar="F|off",
+                        help="paper and robust: refuse a plan that needs more than (1 + F) "
+                             "mu_hat while the plan in use still clears the moose (default "
+                             "0.01; off: use every solved plan, as the paper; "
+                             "docs/controller.md, the safety net)")
 
 
-def robust_friction_excess(args) -> float | None:
-    """``--robust-friction-excess``, checked (None: not given)."""
-    from ecu.variants import ROBUST_FRICTION_EXCESS_MAX
-    value = args.robust_friction_excess
-    if value is None:
-        return None
-    if args.controller != "robust":
-        raise CliError(f"--robust-friction-excess: only with --controller robust (got "
-                       f"{args.controller})")
-    if not 0.0 < value <= ROBUST_FRICTION_EXCESS_MAX:
-        raise CliError(f"--robust-friction-excess {value:g}: expected a fraction of mu_hat in "
-                       f"(0, {ROBUST_FRICTION_EXCESS_MAX:g}]")
-    return value
+def friction_excess(args) -> tuple[bool, float | None]:
+    """``--friction-excess``, checked: (given, the value; None: off)."""
+    from ecu.variants import FRICTION_EXCESS_MAX
+    text = args.friction_excess
+    if text is None:
+        return False, None
+    if args.controller == "aeb":
+        raise CliError("--friction-excess: only with --controller paper or robust (aeb never "
+                       "plans)")
+    if text == "off":
+        return True, None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 < value <= FRICTION_EXCESS_MAX:
+        raise CliError(f"--friction-excess {text}: expected off or a fraction of mu_hat in "
+                       f"(0, {FRICTION_EXCESS_MAX:g}]")
+    return True, value
 
 
 def controller_kinds() -> tuple[str, ...]:

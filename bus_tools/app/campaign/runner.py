@@ -83,8 +83,9 @@ def _settings(case: Case):
     base = replace(ControllerSettings(), solver=SolverSettings(backend=case.planner_backend),
                    predictive_obstacle=case.predictive_obstacle)
     settings = controller_settings(case.controller, case.mu_hat, base)
-    if case.robust_friction_excess is not None:
-        settings = replace(settings, robust_friction_excess=case.robust_friction_excess)
+    if case.friction_excess is not None:  # "off": every solved plan, as the paper
+        settings = replace(settings, friction_excess=None if case.friction_excess == "off"
+                           else float(case.friction_excess))
     return settings
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ecu.planner import PlannerParams
-from ecu.variants import CONTROLLER_KINDS, ROBUST_FRICTION_EXCESS_MAX
+from ecu.variants import CONTROLLER_KINDS, FRICTION_EXCESS_MAX
 from plant.scenario import (BUILTIN_SCENARIOS, Scenario, ScenarioError,
                             load_scenario, scenario_from_dict, scenario_to_toml)
 
@@ -59,7 +59,7 @@ AXES: dict[str, str] = {
 """Every axis a sweep may name, with its meaning (the spec's keys, as written)."""
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
-RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "robust_friction_excess",
+RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "friction_excess",
             "predictive_obstacle"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
@@ -107,8 +107,9 @@ class SweepSpec:
     """The NLP back end (the paper's plain IPOPT by default)."""
     faults: str | None = None
     """Bus mode only: ``moose-hil run --faults`` for every run (seeded per run)."""
-    robust_friction_excess: float | None = None
-    """The ``robust`` runs' ``ControllerSettings.robust_friction_excess`` (None: off)."""
+    friction_excess: float | str | None = None
+    """The planning runs' (``paper``, ``robust``) ``ControllerSettings.friction_excess``: a
+    fraction of mu_hat, or ``"off"`` (None: not given, the controller's default)."""
     predictive_obstacle: bool = False
     """The planning runs (``paper``, ``robust``) plan with the obstacle edge where it will be
     (``ControllerSettings.predictive_obstacle``; the same runs for a standing obstacle)."""
@@ -142,8 +143,9 @@ class Case:
     """The ECU's friction estimate for this run."""
     planner_backend: str = "ipopt"
     faults: str | None = None
-    robust_friction_excess: float | None = None
-    """``robust`` runs only: refuse plans that need more than (1 + this) mu_hat (None: off)."""
+    friction_excess: float | str | None = None
+    """``paper`` and ``robust`` runs: ``--friction-excess`` (a fraction of mu_hat, or ``"off"``;
+    None: not given, the controller's default)."""
     predictive_obstacle: bool = False
     """Plan with the obstacle edge where it will be (``--predictive-obstacle``)."""
     search_cell: int = -1
@@ -157,8 +159,8 @@ class Case:
                    "--planner-backend", self.planner_backend]
         if self.faults:
             options += ["--faults", f"{self.faults},seed={self.seed}"]
-        if self.robust_friction_excess is not None:
-            options += ["--robust-friction-excess", repr(self.robust_friction_excess)]
+        if self.friction_excess is not None:
+            options += ["--friction-excess", str(self.friction_excess)]
         if self.predictive_obstacle:
             options.append("--predictive-obstacle")
         return options
@@ -170,8 +172,8 @@ class Case:
                     "seed": self.seed, "scenario": self.scenario_toml, "mu_hat": self.mu_hat,
                     "backend": self.planner_backend, "faults": self.faults}
         # the keys of runs without these stay as they were
-        if self.robust_friction_excess is not None:
-            identity["robust_friction_excess"] = self.robust_friction_excess
+        if self.friction_excess is not None:
+            identity["friction_excess"] = self.friction_excess
         if self.predictive_obstacle:
             identity["predictive_obstacle"] = True
         text = json.dumps(identity, sort_keys=True, default=repr)
@@ -350,17 +352,17 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
             if "seed=" in faults:
                 errors.append(f"{source}: run.faults: no seed= here: each run's fault seed "
                               "comes from the sweep's seed")
-    if "robust_friction_excess" in raw_run:
-        friction_excess = raw_run["robust_friction_excess"]
-        if not _is_number(friction_excess) or \
-                not 0.0 < friction_excess <= ROBUST_FRICTION_EXCESS_MAX:
-            errors.append(f"{source}: run.robust_friction_excess: expected a fraction of mu_hat "
-                          f"in (0, {ROBUST_FRICTION_EXCESS_MAX:g}], got {friction_excess!r}")
+    if "friction_excess" in raw_run:
+        friction_excess = raw_run["friction_excess"]
+        if friction_excess != "off" and (not _is_number(friction_excess) or
+                                         not 0.0 < friction_excess <= FRICTION_EXCESS_MAX):
+            errors.append(f"{source}: run.friction_excess: expected \"off\" or a fraction of "
+                          f"mu_hat in (0, {FRICTION_EXCESS_MAX:g}], got {friction_excess!r}")
             friction_excess = None
-        elif "robust" not in controllers:
-            errors.append(f"{source}: run.robust_friction_excess: only for the robust "
-                          f"controller, and run.controller is {list(controllers)}")
-        else:
+        elif not {"paper", "robust"} & set(controllers):
+            errors.append(f"{source}: run.friction_excess: only for the planning controllers "
+                          f"(paper, robust), and run.controller is {list(controllers)}")
+        elif friction_excess != "off":
             friction_excess = float(friction_excess)
 
     if base_scenario is not None and base_scenario.obstacle is None:
@@ -371,7 +373,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
         raise SweepSpecError("invalid sweep:\n  " + "\n  ".join(errors))
     spec = SweepSpec(name=name, base=base, base_scenario=base_scenario, seed=seed, axes=axes,
                      controllers=controllers, mode=mode, planner_backend=backend, faults=faults,
-                     robust_friction_excess=friction_excess, predictive_obstacle=predictive,
+                     friction_excess=friction_excess, predictive_obstacle=predictive,
                      search=search, source=data)
     count = len(spec.cells()) * len(controllers)
     if count > MAX_RUNS:
@@ -458,8 +460,7 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
                 seed=spec.seed, base=spec.base, scenario_toml=scenario_to_toml(scenario, header),
                 mu_hat=mu_hat_for(values), planner_backend=spec.planner_backend,
                 faults=spec.faults, search_cell=search_cell, search_step=search_step,
-                robust_friction_excess=(spec.robust_friction_excess if controller == "robust"
-                                        else None),
+                friction_excess=spec.friction_excess if controller != "aeb" else None,
                 predictive_obstacle=spec.predictive_obstacle and controller != "aeb")
 
 

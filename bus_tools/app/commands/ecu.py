@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from ..options import (CliError, add_bus_options, add_busy_poll_option, add_controller_options,
-                       add_log_option, busy_poll_us, robust_friction_excess,
+                       add_log_option, busy_poll_us, friction_excess,
                        add_recording_options, add_secoc_options, bus_config, open_frame_log,
                        recorder_for, save_npz, secoc_config, write_json)
 
@@ -31,9 +31,9 @@ def cmd_ecu(args) -> int:
                     predictive_obstacle=args.predictive_obstacle))
     except VariantError as exc:
         raise CliError(str(exc)) from exc
-    excess = robust_friction_excess(args)
-    if excess is not None:
-        controller = replace(controller, robust_friction_excess=excess)
+    excess_given, excess = friction_excess(args)
+    if excess_given:
+        controller = replace(controller, friction_excess=excess)
     settings = EcuSettings(controller=controller, wait_for_plant_s=args.wait_for_plant_s,
                            stop_at_s_m=faults.stop_at_s_m if faults.stop_node == "ecu" else None,
                            realtime_backend="fatrop" if auto else None,
@@ -62,8 +62,7 @@ def cmd_ecu(args) -> int:
                                       "safe_state": result.safe_state,
                                       "controller": controller.kind,
                                       "mu_hat": controller.planner.mu_hat,
-                                      "robust_friction_excess":
-                                          controller.robust_friction_excess,
+                                      "friction_excess": controller.friction_excess,
                                       "planner_backend": node.planner_backend,
                                       "timing": node.timing(),
                                       "safety": (node.controller.safety_summary()
