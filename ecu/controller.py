@@ -329,7 +329,7 @@ class Controller:
             return True
         reference = self.active
         if reference is not None and self.road is not None:
-            time_s, s, e = self._now[0], self._now[1], self._now[2]
+            time_s, s, e = self._now[:3]
             _, emin, emax = drivable_bounds(self.road, self.obstacle, reference.s_nodes, time_s)
             if reference_blocked(reference, emin, emax, s, e,
                                  self.settings.monitor.bound_tolerance_m):

@@ -198,8 +198,6 @@ class EcuNode:
                 self.planner = MotionPlanner(self.planner.params, solver)
                 self.planner.warm_up()
         self.planner_backend = solver.backend
-        if not realtime:
-            self.nb.busy_poll_ns = int(self.settings.lockstep_busy_poll_us * 1e3)
         if realtime:
             self.nb.defer_log()  # a --log is written after the run, not inside a tick
             from bus_tools.host.realtime import raise_priority
@@ -212,6 +210,8 @@ class EcuNode:
             # when the planner thread holds the GIL in its Python parts, the loop waits at most
             # this long for it (the default 5 ms would make a command late)
             sys.setswitchinterval(0.0002)
+        else:
+            self.nb.busy_poll_ns = int(self.settings.lockstep_busy_poll_us * 1e3)
         settings = replace(self.settings.controller, execution=execution,
                            planner=self.planner.params, solver=solver)
         self.controller = Controller(settings, planner=self.planner)
