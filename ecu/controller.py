@@ -72,7 +72,9 @@ class ControllerSettings:
     the car short of the obstacle (after ``robust_brake_delay_s``, at the follower's own
     deceleration at the limit) it does what ``aeb`` does, never worse than that; otherwise, when
     plan timing is simulated (not ``ExecutionSettings.deadline``), the first plan starts at
-    detection from the measured state instead of after 2 m of straight braking."""
+    detection from the measured state instead of after 2 m of straight braking. Its planner
+    and follower parameters differ too (``ecu.variants.controller_settings``: a wider margin
+    from the road's far edge, a higher yaw-moment saturation)."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the

@@ -76,6 +76,9 @@ class FollowerParams:
     cy: tuple[float, float, float, float] = (1.193, 1.193, 1.193, 1.193)
     min_speed_mps: float = 0.5
     """Guard for divisions by vx near standstill."""
+    yaw_moment_limit_scale: float = 1.0
+    """Beyond the paper (``robust``): the saturation of the desired yaw moment (34a) is this
+    times the paper's m g w / 2. 1.0: the paper."""
     compiled: bool = True
     """Evaluate the step as the equations' CasADi function, compiled to C where a compiler
     works (else CasADi's virtual machine): the same results to the bit as ``False``, the
@@ -87,8 +90,10 @@ class FollowerParams:
 
     @property
     def mz_limit_nm(self) -> float:
-        """Saturation of the desired yaw moment: m g w / 2."""
-        return self.mass_kg * self.gravity_mps2 * self.half_track_m / 2
+        """Saturation of the desired yaw moment: m g w / 2 (the paper), times
+        ``yaw_moment_limit_scale``."""
+        return (self.yaw_moment_limit_scale * self.mass_kg * self.gravity_mps2
+                * self.half_track_m / 2)
 
 
 @dataclass

@@ -50,6 +50,10 @@ class PlannerParams:
     """Planning horizon sf - ss."""
     e_margin_m: float = 0.5
     """Margin of the soft constraints (10)."""
+    road_margin_m: float | None = None
+    """Beyond the paper (``robust``): the margin of (10a) from emax, the road's left edge (the
+    obstacle bounds e only from below, ``constraints.drivable_bounds``), when it differs from
+    ``e_margin_m``. None: ``e_margin_m``, the paper's one margin for road and obstacle."""
     w_min_m2ps2: float = 1.0
     """Lower bound of w = v^2."""
     sigma_min_rad: float = -math.pi / 2 + 0.1
@@ -416,9 +420,10 @@ class MotionPlanner:
             return slack_of(i) + p.mu_hat if self.settings.friction_offset else slack_of(i)
 
         objective = 0
+        left_margin = p.e_margin_m if p.road_margin_m is None else p.road_margin_m
         for i in range(n + 1):
             e_i, w_i = xs[i][0], xs[i][2]
-            p_left = ca.fmax(e_i - par_emax[i] + p.e_margin_m, 0)              # (10a)
+            p_left = ca.fmax(e_i - par_emax[i] + left_margin, 0)               # (10a)
             p_right = ca.fmax(par_emin[i] - e_i + p.e_margin_m, 0)             # (10b)
             objective += w_i + p.c_e * p_left**2 + p.c_e * p_right**2
         friction_excess = slack_of(0) if self.settings.friction_offset else mu_of(0) - p.mu_hat

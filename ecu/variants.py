@@ -4,9 +4,11 @@
   printed. The default.
 - ``aeb``: the baseline every new car has: straight-line braking at the friction limit from
   detection, never steering (``ControllerSettings.kind``).
-- ``robust``: the paper's, but braking alone where it stops the car short of the obstacle, and
-  the first plan from detection instead of after 2 m of straight braking (in lockstep and in
-  process; docs/controller.md, the controller variants).
+- ``robust``: the paper's, but braking alone where it stops the car short of the obstacle, the
+  first plan from detection instead of after 2 m of straight braking (in lockstep and in
+  process), a wider margin (10a) from the road's far edge (``ROBUST_ROAD_MARGIN_M``) and a
+  higher saturation of the follower's yaw moment (34a) (``ROBUST_YAW_MOMENT_LIMIT_SCALE``)
+  (docs/controller.md, the controller variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -30,6 +32,16 @@ FRICTION_EXCESS_MAX = 10.0
 """The largest ``ControllerSettings.friction_excess`` a command line or sweep accepts (a
 fraction of mu_hat; above 0)."""
 
+ROBUST_ROAD_MARGIN_M = 0.8
+"""``robust``'s margin (10a) from the road's left edge (``PlannerParams.road_margin_m``; the
+paper's e_margin_m is 0.5): the car overshoots its plan's swerve toward that edge, lagging the
+plan's reversal of the lateral acceleration. Chosen on the goals grid among 0.8 and 1.1 m
+(docs/controller.md, the controller variants)."""
+ROBUST_YAW_MOMENT_LIMIT_SCALE = 1.5
+"""``robust``'s saturation of the desired yaw moment (34a), in units of the paper's m g w / 2
+(``FollowerParams.yaw_moment_limit_scale``): a reversal of the lateral acceleration waits for
+the car to turn, with Mz_des at that limit. Chosen on the goals grid among 1.5 and 2."""
+
 
 class VariantError(ValueError):
     """An unknown controller kind or a friction estimate out of range."""
@@ -38,17 +50,27 @@ class VariantError(ValueError):
 def controller_settings(kind: str = "paper", mu_hat: float | None = None,
                         base: ControllerSettings | None = None) -> ControllerSettings:
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the
-    friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged)."""
+    friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged); ``robust``
+    also gets ``ROBUST_ROAD_MARGIN_M`` and ``ROBUST_YAW_MOMENT_LIMIT_SCALE`` where ``base``
+    leaves the paper's values."""
     from .controller import ControllerSettings
     base = base if base is not None else ControllerSettings()
     if kind not in CONTROLLER_KINDS:
         raise VariantError(f"controller {kind!r}: expected one of {', '.join(CONTROLLER_KINDS)}")
     settings = replace(base, kind=kind)
-    if mu_hat is None or mu_hat == base.planner.mu_hat:
-        return settings
-    if not 0.05 <= mu_hat <= 2.5:
-        raise VariantError(f"mu_hat {mu_hat!r}: expected a friction estimate in [0.05, 2.5]")
-    scale = mu_hat / base.planner.mu_hat
-    follower = replace(base.follower, mux=tuple(m * scale for m in base.follower.mux),
-                       muy=tuple(m * scale for m in base.follower.muy))
-    return replace(settings, planner=replace(base.planner, mu_hat=mu_hat), follower=follower)
+    if mu_hat is not None and mu_hat != base.planner.mu_hat:
+        if not 0.05 <= mu_hat <= 2.5:
+            raise VariantError(f"mu_hat {mu_hat!r}: expected a friction estimate in [0.05, 2.5]")
+        scale = mu_hat / base.planner.mu_hat
+        follower = replace(base.follower, mux=tuple(m * scale for m in base.follower.mux),
+                           muy=tuple(m * scale for m in base.follower.muy))
+        settings = replace(settings, planner=replace(base.planner, mu_hat=mu_hat),
+                           follower=follower)
+    if kind == "robust":  # where base keeps the paper's values
+        planner, follower = settings.planner, settings.follower
+        if planner.road_margin_m is None:
+            planner = replace(planner, road_margin_m=ROBUST_ROAD_MARGIN_M)
+        if follower.yaw_moment_limit_scale == 1.0:
+            follower = replace(follower, yaw_moment_limit_scale=ROBUST_YAW_MOMENT_LIMIT_SCALE)
+        settings = replace(settings, planner=planner, follower=follower)
+    return settings

@@ -94,3 +94,19 @@ def test_a_left_reference_steers_left():
         out = follower_step(P, state, meas, av=-6.0, a_perp=7.0, sigma=0.0, dt_s=1e-3)
     assert out.steer_rate_radps > 0
     assert out.alpha_des_front[0] > 0 and out.alpha_star_rear > 0
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.5])
+def test_the_yaw_moment_limit_scales_the_papers_saturation(scale):
+    # a yaw rate the law wants to stop at once: |Mz_des| of (34a) is far above m g w / 2
+    params = FollowerParams(yaw_moment_limit_scale=scale, compiled=False)
+    assert params.mz_limit_nm == pytest.approx(scale * P.mass_kg * P.gravity_mps2
+                                               * P.half_track_m / 2)
+    out = follower_step(params, FollowerState(), straight_measurement(r=3.0), av=-10.0,
+                        a_perp=0.0, sigma=0.0, dt_s=1e-3)
+    assert out.mz_des == -params.mz_limit_nm
+    # the compiled function saturates at the same value, to the bit
+    compiled = follower_step(FollowerParams(yaw_moment_limit_scale=scale, compiled=True),
+                             FollowerState(), straight_measurement(r=3.0), av=-10.0,
+                             a_perp=0.0, sigma=0.0, dt_s=1e-3)
+    assert compiled.mz_des == out.mz_des

@@ -224,3 +224,21 @@ def test_a_start_inside_the_obstacle_gets_a_best_effort_plan_instead_of_infeasib
     assert plan.bound_violation_m == pytest.approx(1.6 - e1, abs=1e-6)
     assert plan.mu == pytest.approx(P.mu_hat, abs=1e-3)
     assert np.all(plan.av <= 1e-6)
+
+
+def test_the_road_margin_keeps_the_plan_further_from_the_far_edge():
+    """``PlannerParams.road_margin_m`` (robust's 0.8 m) is (10a)'s margin from emax alone: at
+    the paper's 0.5 m it is the paper's plan to the bit; wider, the plan stays further from the
+    road's left edge past the obstacle and still clears (12c)."""
+    state = np.array([0.0, 0.0, 625.0 - 2 * 10.5 * 2.0])
+    paper = solve(MotionPlanner(P), 2.0, state, obstacle=MOOSE)
+    same = solve(MotionPlanner(PlannerParams(road_margin_m=P.e_margin_m)), 2.0, state,
+                 obstacle=MOOSE)
+    wider = solve(MotionPlanner(PlannerParams(road_margin_m=0.8)), 2.0, state, obstacle=MOOSE)
+    assert plan_is_usable(paper) and plan_is_usable(wider)
+    assert np.array_equal(paper.e, same.e) and paper.objective == same.objective
+    assert np.max(paper.e) > STRAIGHT.emax_m - 0.5  # the paper's plan enters its margin
+    assert np.max(wider.e) < np.max(paper.e) - 0.2
+    span = (wider.s_nodes >= MOOSE.from_s_m) & (wider.s_nodes <= MOOSE.to_s_m)
+    assert np.all(wider.e[span] >= MOOSE.edge_m)
+    assert wider.mu == pytest.approx(P.mu_hat, abs=1e-4)

@@ -96,3 +96,22 @@ def test_the_predictive_obstacle_changes_nothing_for_a_standing_moose():
     for name in ("s", "e", "vx", "delta", "T_1"):
         assert np.array_equal(observed.trace.column(name), predicted.trace.column(name)), name
     assert observed.summary["v_at_obstacle_kmh"] == predicted.summary["v_at_obstacle_kmh"]
+
+
+def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away():
+    # 100 km/h, the moose 18 m ahead leaving 1.1 m of a 2.5 m half width (a goals-grid cell,
+    # examples/sweeps/goals.toml): no controller misses it, but the swerve's overshoot past
+    # the far edge is robust's wider road margin (10a) and quicker reversal to hold
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
+                               "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
+    robust_settings = controller_settings("robust")
+    earlier = replace(robust_settings,
+                      planner=replace(robust_settings.planner, road_margin_m=None),
+                      follower=replace(robust_settings.follower, yaw_moment_limit_scale=1.0))
+    robust = run_closed_loop(cell, robust_settings, keep_trace=False)
+    before = run_closed_loop(cell, earlier, keep_trace=False)
+    assert before.summary["max_past_edge_m"] > 2.2
+    assert robust.summary["max_past_edge_m"] < 1.8
+    for result in (robust, before):
+        assert "stopped" in result.summary["end_reason"] or "end_s" in result.summary["end_reason"]

@@ -1,0 +1,48 @@
+"""The controller variants' settings (ecu/variants.py, docs/controller.md)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from ecu.controller import ControllerSettings
+from ecu.follower import FollowerParams
+from ecu.planner import PlannerParams
+from ecu.variants import (ROBUST_ROAD_MARGIN_M, ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError,
+                          controller_settings)
+
+
+def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
+    for kind in ("paper", "aeb"):
+        settings = controller_settings(kind)
+        assert settings.kind == kind
+        assert settings.planner == PlannerParams() and settings.follower == FollowerParams()
+
+
+def test_robust_gets_its_road_margin_and_yaw_moment_limit_with_any_friction_estimate():
+    robust = controller_settings("robust")
+    assert robust.planner.road_margin_m == ROBUST_ROAD_MARGIN_M == 0.8
+    assert robust.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE == 1.5
+    assert robust.follower.mz_limit_nm == pytest.approx(1.5 * FollowerParams().mz_limit_nm)
+    # the rest is the paper's
+    assert replace(robust.planner, road_margin_m=None) == PlannerParams()
+    assert replace(robust.follower, yaw_moment_limit_scale=1.0) == FollowerParams()
+    wet = controller_settings("robust", 0.8)
+    assert wet.planner.mu_hat == 0.8 and wet.planner.road_margin_m == ROBUST_ROAD_MARGIN_M
+    assert wet.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE
+    assert wet.follower.mux[0] == pytest.approx(FollowerParams().mux[0] * 0.8 / 1.07)
+
+
+def test_robust_leaves_values_a_base_has_set():
+    base = replace(ControllerSettings(), planner=PlannerParams(road_margin_m=0.6),
+                   follower=FollowerParams(yaw_moment_limit_scale=2.0))
+    robust = controller_settings("robust", None, base)
+    assert robust.planner.road_margin_m == 0.6 and robust.follower.yaw_moment_limit_scale == 2.0
+
+
+@pytest.mark.parametrize("kind,mu_hat,match", [("fast", None, "controller 'fast'"),
+                                               ("robust", 3.0, "mu_hat 3.0")])
+def test_bad_variants_are_named(kind, mu_hat, match):
+    with pytest.raises(VariantError, match=match):
+        controller_settings(kind, mu_hat)
