@@ -63,6 +63,12 @@ class ControllerSettings:
     paper uses the observed position at planning time)."""
     handover_speed_mps: float = 3.0
     """Below this predicted start speed, stop planning and brake straight (near standstill)."""
+    handover_hold_steering: bool = False
+    """Beyond the paper (``robust``): from the hand-over to straight-line braking on, hold the
+    steering wheel where it is (steering rate 0, brakes only, as ``aeb``). Near standstill the
+    follower's slip-angle steering (36) winds the wheels up (the left turn: sigma -61 deg at
+    3 m/s) and the car crawls off the road in its last metre; from 3 m/s it stops within
+    about 0.5 m. False: the paper's follower steers to the end."""
     kind: str = "paper"
     """Which controller: ``paper`` (the planner and follower of docs/controller.md);
     ``aeb``: the baseline every new car has, straight-line braking at the friction limit from
@@ -74,7 +80,8 @@ class ControllerSettings:
     plan timing is simulated (not ``ExecutionSettings.deadline``), the first plan starts at
     detection from the measured state instead of after 2 m of straight braking. Its planner
     and follower parameters differ too (``ecu.variants.controller_settings``: a wider margin
-    from the road's far edge, a higher yaw-moment saturation)."""
+    from the road's far edge, a higher yaw-moment saturation, the steering held from the
+    hand-over on)."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the
@@ -466,7 +473,8 @@ class Controller:
         self.last_reference = (av, a_perp, sigma_ref)
         out = follower_step(self.settings.follower, self.follower_state, meas, av, a_perp,
                             sigma_ref, dt_s)
-        if aeb or self._braking_alone:
+        hold = self.settings.handover_hold_steering and self.schedule.handed_over
+        if aeb or self._braking_alone or hold:
             out.steer_rate_radps = 0.0  # brakes only: the steering wheel stays where it is
         self.last_output = out
         return out

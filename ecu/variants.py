@@ -6,9 +6,11 @@
   detection, never steering (``ControllerSettings.kind``).
 - ``robust``: the paper's, but braking alone where it stops the car short of the obstacle, the
   first plan from detection instead of after 2 m of straight braking (in lockstep and in
-  process), a wider margin (10a) from the road's far edge (``ROBUST_ROAD_MARGIN_M``) and a
+  process), a wider margin (10a) from the road's far edge (``ROBUST_ROAD_MARGIN_M``), a
   higher saturation of the follower's yaw moment (34a) (``ROBUST_YAW_MOMENT_LIMIT_SCALE``)
-  (docs/controller.md, the controller variants).
+  and the steering wheel held from the hand-over to straight-line braking on
+  (``ControllerSettings.handover_hold_steering``) (docs/controller.md, the controller
+  variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -52,7 +54,7 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the
     friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged); ``robust``
     also gets ``ROBUST_ROAD_MARGIN_M`` and ``ROBUST_YAW_MOMENT_LIMIT_SCALE`` where ``base``
-    leaves the paper's values."""
+    leaves the paper's values, and ``handover_hold_steering``."""
     from .controller import ControllerSettings
     base = base if base is not None else ControllerSettings()
     if kind not in CONTROLLER_KINDS:
@@ -72,5 +74,6 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
             planner = replace(planner, road_margin_m=ROBUST_ROAD_MARGIN_M)
         if follower.yaw_moment_limit_scale == 1.0:
             follower = replace(follower, yaw_moment_limit_scale=ROBUST_YAW_MOMENT_LIMIT_SCALE)
-        settings = replace(settings, planner=planner, follower=follower)
+        settings = replace(settings, planner=planner, follower=follower,
+                           handover_hold_steering=True)
     return settings

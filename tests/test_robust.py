@@ -115,3 +115,29 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
     assert robust.summary["max_past_edge_m"] < 1.8
     for result in (robust, before):
         assert "stopped" in result.summary["end_reason"] or "end_s" in result.summary["end_reason"]
+
+
+def test_robust_holds_the_steering_from_the_hand_over_where_the_paper_crawls_off_the_road():
+    # 70 km/h, the moose 18 m ahead leaving 1.1 m of a 2.5 m half width (a goals-grid cell,
+    # examples/sweeps/goals.toml): past the moose, below 3 m/s, the follower's steering (36)
+    # winds the wheels up and the car crawls off the road in its last metre; robust holds the
+    # wheel from the hand-over to straight-line braking on and stops on the road
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
+                               "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
+    robust_settings = controller_settings("robust")
+    steering = replace(robust_settings, handover_hold_steering=False)
+    robust = run_closed_loop(cell, robust_settings)
+    before = run_closed_loop(cell, steering)
+    assert robust.controller.handed_over and before.controller.handed_over
+    assert before.summary["off_road"] and before.summary["max_past_edge_m"] > 0.3
+    assert not robust.summary["off_road"] and not robust.summary["collision"]
+    # the same run up to the hand-over (plan 0, the straight-line braking, from then on)
+    columns, earlier = robust.trace.columns(), before.trace.columns()
+    planned = np.flatnonzero(columns["plan_id"] > 0)
+    handover = planned[-1] + 1
+    assert np.array_equal(columns["delta"][:handover], earlier["delta"][:handover])
+    assert np.all(columns["plan_id"][handover:] == 0)
+    assert np.all(columns["steer_rate"][handover + 1:] == 0.0)
+    assert np.ptp(columns["delta"][handover + 1:]) < 1e-9
+    assert np.ptp(earlier["delta"][handover + 1:]) > 0.1

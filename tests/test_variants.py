@@ -18,9 +18,10 @@ def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
         settings = controller_settings(kind)
         assert settings.kind == kind
         assert settings.planner == PlannerParams() and settings.follower == FollowerParams()
+        assert not settings.handover_hold_steering  # the paper's follower steers to the end
 
 
-def test_robust_gets_its_road_margin_and_yaw_moment_limit_with_any_friction_estimate():
+def test_robust_gets_its_margin_yaw_limit_and_steering_hold_with_any_friction_estimate():
     robust = controller_settings("robust")
     assert robust.planner.road_margin_m == ROBUST_ROAD_MARGIN_M == 0.8
     assert robust.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE == 1.5
@@ -28,6 +29,7 @@ def test_robust_gets_its_road_margin_and_yaw_moment_limit_with_any_friction_esti
     # the rest is the paper's
     assert replace(robust.planner, road_margin_m=None) == PlannerParams()
     assert replace(robust.follower, yaw_moment_limit_scale=1.0) == FollowerParams()
+    assert robust.handover_hold_steering and not ControllerSettings().handover_hold_steering
     wet = controller_settings("robust", 0.8)
     assert wet.planner.mu_hat == 0.8 and wet.planner.road_margin_m == ROBUST_ROAD_MARGIN_M
     assert wet.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE
