@@ -117,7 +117,7 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
         assert "stopped" in result.summary["end_reason"] or "end_s" in result.summary["end_reason"]
 
 
-def test_robust_holds_the_steering_from_the_hand_over_where_the_paper_crawls_off_the_road():
+def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_off_the_road():
     # 70 km/h, the moose 18 m ahead leaving 1.1 m of a 2.5 m half width (a goals-grid cell,
     # examples/sweeps/goals.toml): past the moose, below 3 m/s, the follower's steering (36)
     # winds the wheels up and the car crawls off the road in its last metre; robust holds the
