@@ -14,7 +14,8 @@ Pure functions of the measured state, the plan and the road; time is an argument
   brakes at the friction limit while steering to hold the road: the direction of the
   acceleration is chosen like (20)-(21), with a lateral part from a law on sigma and e that
   the particle model (8) inverts, and a braking part that never falls below
-  ``min_braking_share`` of the friction ellipse, so the car always ends in a stop.
+  ``min_braking_share`` of the friction ellipse, so the car always ends in a stop
+  (``recovery_braking_share`` while it moves further off the road).
 """
 
 from __future__ import annotations
@@ -141,6 +142,12 @@ class FallbackParams:
     min_braking_share: float = 0.6
     """av <= -share mu_hat g: the lateral part never takes more than sqrt(1 - share^2) of the
     friction ellipse (4), so the car always brakes and ends in a stop."""
+    recovery_braking_share: float | None = 0.15
+    """The braking floor instead of ``min_braking_share`` while the car is off the road and
+    moving further off it (outside an edge, its velocity pointing out; the obstacle does not
+    count: there braking and swerving stay as they are). The lateral part may then take sqrt(1 - 0.15^2) = 0.99 of the ellipse instead of
+    0.8: a car sliding off the road at speed turns back sooner (docs/controller.md, the
+    safety net: the goals grid's runaways). None: ``min_braking_share`` always."""
     lookahead_s: float = 1.0
     """The drivable area is taken over the distance the car covers in this time (at least
     the next metre): the lateral target is inside it everywhere there."""
@@ -156,10 +163,11 @@ def fallback_target(params: FallbackParams, e: float, emin: float, emax: float) 
 
 
 def fallback_reference(params: FallbackParams, planner: PlannerParams, e: float, sigma: float,
-                       speed: float, kappa: float, emin: float, emax: float
-                       ) -> tuple[float, float, float]:
+                       speed: float, kappa: float, emin: float, emax: float,
+                       off_road: bool = False) -> tuple[float, float, float]:
     """(av, a_perp, sigma_ref) for the follower: brake at the friction limit while steering
-    toward the lateral target in [emin, emax] (the drivable area ahead).
+    toward the lateral target in [emin, emax] (the drivable area ahead); ``off_road``: the car
+    is outside an edge of the road and moving further out (``recovery_braking_share``).
 
     With sigma_ref the car's own sigma, theta_s (21) is the direction of the acceleration
     relative to the path; a_perp follows from (8) in time, d(sigma)/dt = a_perp / v -
@@ -173,7 +181,10 @@ def fallback_reference(params: FallbackParams, planner: PlannerParams, e: float,
     f = max(1.0 - kappa * e, 0.1)
     a_perp = speed * params.heading_rate_per_s * error \
         + kappa * speed**2 * math.cos(sigma) / f
-    lateral_limit = mu_g * math.sqrt(max(1.0 - params.min_braking_share**2, 0.0))
+    share = params.min_braking_share
+    if off_road and params.recovery_braking_share is not None:
+        share = params.recovery_braking_share  # turn back onto the road with more of it
+    lateral_limit = mu_g * math.sqrt(max(1.0 - share**2, 0.0))
     k_a_perp = max(-lateral_limit, min(lateral_limit, planner.k * a_perp))
     av = -math.sqrt(max(mu_g**2 - k_a_perp**2, 0.0))
     return av, k_a_perp / planner.k, sigma

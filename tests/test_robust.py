@@ -108,7 +108,8 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
     robust_settings = controller_settings("robust")
     earlier = replace(robust_settings,
                       planner=replace(robust_settings.planner, road_margin_m=None),
-                      follower=replace(robust_settings.follower, yaw_moment_limit_scale=1.0))
+                      follower=replace(robust_settings.follower, yaw_moment_limit_scale=1.0),
+                      fallback=replace(robust_settings.fallback, recovery_braking_share=None))
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["max_past_edge_m"] > 2.2

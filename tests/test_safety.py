@@ -15,7 +15,8 @@ from ecu.planner import MotionPlanner, Plan, PlannerParams, SolverSettings, brak
 from ecu.safety import (FallbackParams, PlanMonitorParams, fallback_reference, fallback_target,
                         plan_departure, reference_blocked)
 from plant.judge import Judge
-from plant.scenario import BUILTIN_SCENARIOS, CurvatureSegment, Obstacle, Scenario
+from plant.scenario import (BUILTIN_SCENARIOS, CurvatureSegment, Obstacle, Scenario,
+                            scenario_from_dict)
 
 P = PlannerParams()
 MONITOR = PlanMonitorParams()
@@ -134,13 +135,30 @@ def test_on_a_curve_the_fallback_follows_the_road():
 
 def test_heading_off_the_road_the_fallback_turns_back_and_still_brakes():
     # 0.5 m past the left edge, the velocity 0.3 rad further to the left
-    av, a_perp, sigma = fallback_reference(FALLBACK, P, 3.0, 0.3, 15.0, 0.0, -2.5, 2.5)
+    av, a_perp, sigma = fallback_reference(FALLBACK, P, 3.0, 0.3, 15.0, 0.0, -2.5, 2.5, True)
     assert a_perp < 0 and sigma == 0.3
     theta = math.atan2(P.k**2 * a_perp, av)
     assert -math.pi < theta < -math.pi / 2  # braking and turning right
-    assert av <= -FALLBACK.min_braking_share * MU_G + 1e-12
+    # outside the road: the recovery share's floor (the ellipse's 0.6 on the road)
+    assert av <= -FALLBACK.recovery_braking_share * MU_G + 1e-12
     assert av**2 + (P.k * a_perp) ** 2 == pytest.approx(MU_G**2)  # on the friction ellipse
     assert fallback_target(FALLBACK, 3.0, -2.5, 2.5) == 2.0
+
+
+def test_off_the_road_the_fallback_turns_back_with_more_of_the_ellipse():
+    # 0.5 m past the left edge at 22 m/s, the velocity 0.2 rad further out: the braking floor
+    # drops from 0.6 of the ellipse to the recovery share; on the road the two are the same
+    recovering = FallbackParams(recovery_braking_share=0.15)
+    fixed = FallbackParams(recovery_braking_share=None)
+    av, a_perp, _ = fallback_reference(recovering, P, 3.0, 0.2, 22.0, 0.0, -2.5, 2.5, True)
+    av_fixed, a_perp_fixed, _ = fallback_reference(fixed, P, 3.0, 0.2, 22.0, 0.0, -2.5, 2.5,
+                                                   True)
+    assert av == pytest.approx(-0.15 * MU_G) and av_fixed == pytest.approx(-0.6 * MU_G)
+    assert P.k * a_perp == pytest.approx(-math.sqrt(1 - 0.15**2) * MU_G)
+    assert a_perp < a_perp_fixed < 0
+    assert av**2 + (P.k * a_perp) ** 2 == pytest.approx(MU_G**2)  # on the friction ellipse
+    assert fallback_reference(recovering, P, 3.0, 0.2, 22.0, 0.0, -2.5, 2.5, False) == \
+        (av_fixed, a_perp_fixed, 0.2)
 
 
 # -- the judge -----------------------------------------------------------------------------------
@@ -201,6 +219,34 @@ def test_without_any_plan_the_fallback_holds_a_right_curve_and_stops():
 
 
 @pytest.mark.slow
+def test_heading_out_of_the_road_the_fallback_turns_back_within_2_m_where_paper_ran_away():
+    """100 km/h, the moose 22 m ahead leaving 0.7 m of a 2.5 m half width (a goals-grid cell,
+    examples/sweeps/goals.toml, one of paper's two runaways): past the moose the car slides
+    out of its plan and the drivable area. With the braking floor at 0.6 of the ellipse the
+    fallback leaves only 0.8 of it to turn back, and the car ends 2.4 m past the edge; with the
+    recovery share it turns back with more and stays within 2 m. The two runs are the same
+    until the fallback engages."""
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
+                               "obstacle": {"from_s_m": 22.0, "to_s_m": 24.0, "edge_m": 1.8}})
+    recovering = run_closed_loop(cell)
+    fixed = run_closed_loop(cell, ControllerSettings(
+        fallback=FallbackParams(recovery_braking_share=None)))
+    first = recovering.summary["safety"]["fallback_first"]
+    assert first == fixed.summary["safety"]["fallback_first"] and first["kind"] == "plan_left"
+    assert fixed.summary["max_past_edge_m"] > 2.2
+    assert recovering.summary["max_past_edge_m"] < 2.0
+    assert not recovering.summary["collision"] and not fixed.summary["collision"]
+    columns, other = recovering.trace.columns(), fixed.trace.columns()
+    engaged = int(np.searchsorted(columns["time_s"], first["time_s"]))
+    assert np.array_equal(columns["e"][:engaged], other["e"][:engaged])
+    # the braking floor: 0.6 of the ellipse without the recovery share, 0.15 with it
+    assert np.max(other["av_ref"][engaged:]) <= -FALLBACK.min_braking_share * MU_G + 1e-9
+    assert np.max(columns["av_ref"][engaged:]) == pytest.approx(
+        -FALLBACK.recovery_braking_share * MU_G)
+
+
+@pytest.mark.slow
 def test_80kmh_the_car_that_left_its_plan_brakes_and_returns_instead_of_running_away():
     """80 km/h, half width 3 m, the moose at 16-18 m blocking e < 1.6 m (the grid's runaway:
     followed a plan that needs mu 2.4 at 22 m, drove 186 m off the road on its tick limit).
@@ -251,10 +297,15 @@ def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
 ])
 @pytest.mark.slow
 def test_no_run_ends_on_its_tick_limit_or_far_off_the_road(cell, past_edge_m):
-    """The grid's worst cells end stopped, less than 2 m past the edge (the last hits the
-    moose: no controller avoids that one; before the friction refusal it ended 3.9 m past)."""
+    """The grid's worst cells end stopped or at their end distance (50 m), never on the tick
+    limit, less than 2 m past the edge. The last hits the moose (no controller avoids that
+    one; before the friction refusal it ended 3.9 m past): sliding off the road after it, the
+    fallback turns back with the recovery share and reaches 50 m at 18 km/h, 1.34 m past the
+    edge, where braking at 0.6 of the ellipse stopped the car 1.76 m past."""
     summary = run_closed_loop(case(*cell), max_ticks=20_000).summary
-    assert summary["end_reason"].startswith("nearly stopped")
+    assert summary["end_reason"].startswith(("nearly stopped", "end_s"))
+    if cell[0] < 90.0:
+        assert summary["end_reason"].startswith("nearly stopped")
     assert summary["max_past_edge_m"] <= past_edge_m
 
 
