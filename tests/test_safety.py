@@ -240,10 +240,17 @@ def test_heading_out_of_the_road_the_fallback_turns_back_within_2_m_where_paper_
     columns, other = recovering.trace.columns(), fixed.trace.columns()
     engaged = int(np.searchsorted(columns["time_s"], first["time_s"]))
     assert np.array_equal(columns["e"][:engaged], other["e"][:engaged])
-    # the braking floor: 0.6 of the ellipse without the recovery share, 0.15 with it
+    # the braking floor: 0.6 of the ellipse without the recovery share, 0.15 with it, but only
+    # while the car is past the (left) edge and moving further out; heading back, 0.6 again
     assert np.max(other["av_ref"][engaged:]) <= -FALLBACK.min_braking_share * MU_G + 1e-9
     assert np.max(columns["av_ref"][engaged:]) == pytest.approx(
         -FALLBACK.recovery_braking_share * MU_G)
+    sigma = columns["dpsi"] + np.arctan2(columns["vy"], np.maximum(columns["vx"], 0.1))
+    after = np.arange(len(sigma)) >= engaged
+    moving_out = after & (columns["e"] > cell.road_half_width_m) & (sigma > 0.0)
+    back = after & (columns["plan_id"] == -1) & ~moving_out
+    assert moving_out.any() and back.any()
+    assert np.all(columns["av_ref"][back] <= -FALLBACK.min_braking_share * MU_G + 1e-9)
 
 
 @pytest.mark.slow
