@@ -421,7 +421,7 @@ class Controller:
         # off the road and moving further off it (the velocity's angle to the path outward)
         off_road = (e > road.emax_m and sigma > 0.0) or (e < road.emin_m and sigma < 0.0)
         return fallback_reference(fb, self.settings.planner, e, sigma, speed,
-                                  self.road.kappa_at(s), low, high, off_road)
+                                  road.kappa_at(s), low, high, off_road)
 
     def safety_summary(self) -> dict:
         """The safety net's part of a run summary."""

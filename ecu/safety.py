@@ -145,9 +145,10 @@ class FallbackParams:
     recovery_braking_share: float | None = 0.15
     """The braking floor instead of ``min_braking_share`` while the car is off the road and
     moving further off it (outside an edge, its velocity pointing out; the obstacle does not
-    count: there braking and swerving stay as they are). The lateral part may then take sqrt(1 - 0.15^2) = 0.99 of the ellipse instead of
-    0.8: a car sliding off the road at speed turns back sooner (docs/controller.md, the
-    safety net: the goals grid's runaways). None: ``min_braking_share`` always."""
+    count: there braking and swerving stay as they are). The lateral part may then take
+    sqrt(1 - 0.15^2) = 0.99 of the ellipse instead of 0.8: a car sliding off the road at speed
+    turns back sooner (docs/controller.md, the safety net: the goals grid's runaways). None:
+    ``min_braking_share`` always."""
     lookahead_s: float = 1.0
     """The drivable area is taken over the distance the car covers in this time (at least
     the next metre): the lateral target is inside it everywhere there."""
