@@ -408,20 +408,19 @@ class Controller:
         lateral target lies inside the drivable area over the next ``lookahead_s`` of travel
         (the road's own width where the obstacle leaves no room)."""
         _, s, e, sigma, speed = self._now
-        fb = self.settings.fallback
-        if self.road is None:
+        fb, road = self.settings.fallback, self.road
+        if road is None:
             return fallback_reference(fb, self.settings.planner, e, sigma, speed, 0.0,
                                       -math.inf, math.inf)
         ahead = s + np.linspace(0.0, max(1.0, speed * fb.lookahead_s), 6)
-        _, emin, emax = drivable_bounds(self.road, self.obstacle, ahead, time_s)
+        _, emin, emax = drivable_bounds(road, self.obstacle, ahead, time_s)
         low, high = float(np.max(emin)), float(np.min(emax))
         if low >= high:
-            low, high = self.road.emin_m, self.road.emax_m
-        road = self.road
-        # off the road and moving further off it (the velocity's angle to the path outward)
-        off_road = (e > road.emax_m and sigma > 0.0) or (e < road.emin_m and sigma < 0.0)
+            low, high = road.emin_m, road.emax_m
+        # past an edge with the velocity's angle to the path pointing further out
+        moving_off_road = (e > road.emax_m and sigma > 0.0) or (e < road.emin_m and sigma < 0.0)
         return fallback_reference(fb, self.settings.planner, e, sigma, speed,
-                                  road.kappa_at(s), low, high, off_road)
+                                  road.kappa_at(s), low, high, moving_off_road)
 
     def safety_summary(self) -> dict:
         """The safety net's part of a run summary."""

@@ -165,10 +165,10 @@ def fallback_target(params: FallbackParams, e: float, emin: float, emax: float) 
 
 def fallback_reference(params: FallbackParams, planner: PlannerParams, e: float, sigma: float,
                        speed: float, kappa: float, emin: float, emax: float,
-                       off_road: bool = False) -> tuple[float, float, float]:
+                       moving_off_road: bool = False) -> tuple[float, float, float]:
     """(av, a_perp, sigma_ref) for the follower: brake at the friction limit while steering
-    toward the lateral target in [emin, emax] (the drivable area ahead); ``off_road``: the car
-    is outside an edge of the road and moving further out (``recovery_braking_share``).
+    toward the lateral target in [emin, emax] (the drivable area ahead); ``moving_off_road``:
+    the car is outside an edge of the road and moving further out (``recovery_braking_share``).
 
     With sigma_ref the car's own sigma, theta_s (21) is the direction of the acceleration
     relative to the path; a_perp follows from (8) in time, d(sigma)/dt = a_perp / v -
@@ -183,7 +183,7 @@ def fallback_reference(params: FallbackParams, planner: PlannerParams, e: float,
     a_perp = speed * params.heading_rate_per_s * error \
         + kappa * speed**2 * math.cos(sigma) / f
     share = params.min_braking_share
-    if off_road and params.recovery_braking_share is not None:
+    if moving_off_road and params.recovery_braking_share is not None:
         share = params.recovery_braking_share  # turn back onto the road with more of it
     lateral_limit = mu_g * math.sqrt(max(1.0 - share**2, 0.0))
     k_a_perp = max(-lateral_limit, min(lateral_limit, planner.k * a_perp))

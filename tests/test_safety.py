@@ -13,7 +13,7 @@ from bus_tools.app.closed_loop import run_closed_loop
 from ecu.controller import Controller, ControllerSettings
 from ecu.planner import MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan
 from ecu.safety import (FallbackParams, PlanMonitorParams, fallback_reference, fallback_target,
-                        plan_departure, reference_blocked)
+                        plan_departure, reference_blocked, velocity_angle)
 from plant.judge import Judge
 from plant.scenario import (BUILTIN_SCENARIOS, CurvatureSegment, Obstacle, Scenario,
                             scenario_from_dict)
@@ -245,7 +245,8 @@ def test_heading_out_of_the_road_the_fallback_turns_back_within_2_m_where_paper_
     assert np.max(other["av_ref"][engaged:]) <= -FALLBACK.min_braking_share * MU_G + 1e-9
     assert np.max(columns["av_ref"][engaged:]) == pytest.approx(
         -FALLBACK.recovery_braking_share * MU_G)
-    sigma = columns["dpsi"] + np.arctan2(columns["vy"], np.maximum(columns["vx"], 0.1))
+    sigma = np.array([velocity_angle(*sample) for sample in
+                      zip(columns["dpsi"], columns["vx"], columns["vy"])])
     after = np.arange(len(sigma)) >= engaged
     moving_out = after & (columns["e"] > cell.road_half_width_m) & (sigma > 0.0)
     back = after & (columns["plan_id"] == -1) & ~moving_out
@@ -296,23 +297,22 @@ def test_70kmh_the_first_plans_converge_and_the_car_stops_short_of_the_moose():
     assert result.trace.columns()["s"][-1] < 20.0
 
 
-@pytest.mark.parametrize("cell, past_edge_m", [
-    ((80.0, 16.0, 1.6, 0.0, 3.0), 2.0),     # the grid's runaway: 186 m off the road
-    ((70.0, 16.0, 1.6, 0.005, 2.5), 2.0),   # the grid's curve: left the road by 5 m
-    ((80.0, 24.0, 1.3, -0.005, 3.0), 0.0),  # the hand-over's braking along the path: 3.7 m
-    ((90.0, 16.0, 1.6, -0.005, 3.0), 2.0),  # hits the moose: was 21 m off at 50 m, then 3.9 m
+@pytest.mark.parametrize("cell, past_edge_m, stops", [
+    ((80.0, 16.0, 1.6, 0.0, 3.0), 2.0, True),     # the grid's runaway: 186 m off the road
+    ((70.0, 16.0, 1.6, 0.005, 2.5), 2.0, True),   # the grid's curve: left the road by 5 m
+    ((80.0, 24.0, 1.3, -0.005, 3.0), 0.0, True),  # the hand-over's braking along the path: 3.7 m
+    ((90.0, 16.0, 1.6, -0.005, 3.0), 2.0, False),  # hits the moose: was 21 m off, then 3.9 m
 ])
 @pytest.mark.slow
-def test_no_run_ends_on_its_tick_limit_or_far_off_the_road(cell, past_edge_m):
+def test_no_run_ends_on_its_tick_limit_or_far_off_the_road(cell, past_edge_m, stops):
     """The grid's worst cells end stopped or at their end distance (50 m), never on the tick
     limit, less than 2 m past the edge. The last hits the moose (no controller avoids that
     one; before the friction refusal it ended 3.9 m past): sliding off the road after it, the
     fallback turns back with the recovery share and reaches 50 m at 18 km/h, 1.34 m past the
     edge, where braking at 0.6 of the ellipse stopped the car 1.76 m past."""
     summary = run_closed_loop(case(*cell), max_ticks=20_000).summary
-    assert summary["end_reason"].startswith(("nearly stopped", "end_s"))
-    if cell[0] < 90.0:
-        assert summary["end_reason"].startswith("nearly stopped")
+    assert summary["end_reason"].startswith(("nearly stopped",) if stops else
+                                            ("nearly stopped", "end_s"))
     assert summary["max_past_edge_m"] <= past_edge_m
 
 
