@@ -26,7 +26,8 @@ CONTRACT = {
              "late_fraction_worst", "ticks", "realtime_factor_in_process",
              "realtime_factor_in_process_worst"),
     "in_process": ("backend", "realtime_factor", "realtime_factor_worst", "baseline_backend",
-                   "baseline_realtime_factor", "ratio_vs_baseline", "tick_us_without_solves"),
+                   "baseline_realtime_factor", "ratio_vs_baseline", "tick_us_without_solves",
+                   "solve_share", "solve_share_worst"),
     "sweep": ("runs", "workers", "runs_per_s_sequential", "runs_per_s_sequential_worst",
               "runs_per_s_cluster", "runs_per_s_cluster_after_start",
               "speedup_vs_sequential", "speedup_vs_sequential_worst",
@@ -62,7 +63,10 @@ def test_bench_quick_writes_the_contract(tmp_path):
     assert in_process["baseline_backend"] == "ipopt" and in_process["scenarios"] == \
         ["straight", "left", "right", "moving"]
     assert 0 < in_process["realtime_factor_worst"] <= in_process["realtime_factor"]
+    # every scenario plans, and the ticks take time too
+    assert 0 < in_process["solve_share"] <= in_process["solve_share_worst"] < 1
     assert in_process["ratio_vs_baseline"] == \
         in_process["realtime_factor"] / in_process["baseline_realtime_factor"]
     assert data["loop"]["realtime_factor_in_process"] == in_process["realtime_factor"]
     assert "in-process loop, paper scenarios" in proc.stdout
+    assert "share of the wall time in solves" in proc.stdout

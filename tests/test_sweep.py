@@ -203,6 +203,81 @@ def test_on_a_curve_from_the_start_the_car_starts_in_steady_cornering():
         World(scenario_from_dict({"curvature": [{"from_s_m": 0.0, "kappa_per_m": 0.15}]}))
 
 
+# -- what physics allows, and the goals counted against it -------------------------------------
+def _point_mass_offset(speed_mps: float, distance_m: float, kappa_per_m: float,
+                       lateral_mps2: float) -> float:
+    """e where a point mass reaches s = distance_m: on the road's path at s = 0 (e = 0, sigma
+    = 0), constant speed, a constant lateral acceleration toward positive e; the Frenet
+    particle model (8) integrated by RK4 in time."""
+    def rhs(state):
+        s, e, sigma = state
+        along = speed_mps * math.cos(sigma) / (1.0 - kappa_per_m * e)
+        return np.array([along, speed_mps * math.sin(sigma),
+                         lateral_mps2 / speed_mps - kappa_per_m * along])
+    state, dt = np.zeros(3), 1e-4
+    while state[0] < distance_m:
+        k1 = rhs(state)
+        k2 = rhs(state + 0.5 * dt * k1)
+        k3 = rhs(state + 0.5 * dt * k2)
+        k4 = rhs(state + dt * k3)
+        state = state + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return float(state[1])
+
+
+@pytest.mark.parametrize("kappa", [-0.006, 0.0, 0.006])
+def test_the_swerve_margin_on_a_curve_is_what_a_point_mass_reaches(kappa):
+    from bus_tools.app.campaign.runner import swerve_limit_kmh, swerve_margin_on_curve
+    from plant.params import GRAVITY_MPS2
+    speed_kmh, distance, edge = 100.0, 18.0, 1.8  # margins 0.8-1.9: where the goals count
+    margin = swerve_margin_on_curve(speed_kmh, distance, edge, 1.0, kappa)
+    reached = _point_mass_offset(speed_kmh / 3.6, distance, kappa, LUMPED_FRICTION * GRAVITY_MPS2)
+    # the small-angle parabola: never more than the point mass reaches, and within 5 %
+    assert 0.95 * reached <= margin * edge <= reached
+    straight = (swerve_limit_kmh(distance, edge, 1.0) / speed_kmh) ** 2
+    if kappa == 0.0:
+        assert margin == pytest.approx(straight, rel=1e-12)
+    elif kappa > 0:  # the swerve toward the curve's inside: the curve takes v^2 kappa
+        assert margin < 0.7 * straight
+    else:
+        assert margin > 1.3 * straight
+    # a curve that takes all the friction leaves nothing to swerve with
+    assert swerve_margin_on_curve(speed_kmh, distance, edge, 1.0, 0.05) == 0.0
+
+
+def _row(controller, speed, safe, *, margin=3.0, on_curve=3.0, braking=False, error=None):
+    row = {axis: None for axis in AXES}
+    row.update({"initial_speed_kmh": speed, "controller": controller, "safe": safe,
+                "swerve_margin": margin, "swerve_margin_on_curve": on_curve,
+                "braking_suffices": braking, "error": error})
+    return row
+
+
+def test_the_summary_counts_the_unsafe_runs_where_physics_says_safe():
+    from bus_tools.app.campaign.results import goals_by_controller
+    rows = [
+        _row("robust", 60.0, False, braking=True),          # every goal missed, aeb safe
+        _row("aeb", 60.0, True, braking=True),
+        _row("robust", 70.0, False, margin=2.5, on_curve=1.5),  # only the straight criterion
+        _row("aeb", 70.0, False, margin=2.5, on_curve=1.5),
+        _row("robust", 80.0, True, margin=1.0, on_curve=None),
+        _row("aeb", 80.0, True, margin=1.0, on_curve=None),
+        _row("robust", 90.0, False, error="boom"),          # counted nowhere
+        _row("aeb", 90.0, True),
+    ]
+    goals = goals_by_controller(rows)
+    assert goals["robust"] == {
+        "cases_twice_the_room": 2, "unsafe_twice_the_room": 2,
+        "cases_twice_the_room_on_curve": 1, "unsafe_twice_the_room_on_curve": 1,
+        "cases_braking_suffices": 1, "unsafe_braking_suffices": 1,
+        "unsafe_where_aeb_safe": 1}
+    assert goals["aeb"]["unsafe_where_aeb_safe"] == 0
+    assert goals["aeb"]["cases_twice_the_room"] == 3
+    assert goals["aeb"]["unsafe_twice_the_room"] == 1
+    # without aeb in the sweep there is nothing to compare with
+    alone = goals_by_controller([r for r in rows if r["controller"] == "robust"])
+    assert alone["robust"]["unsafe_where_aeb_safe"] is None
+
+
 # -- the command, end to end ------------------------------------------------------------------
 GRID = """
 name = "t"
@@ -250,6 +325,20 @@ def test_a_sweep_writes_the_contract(grid_two_workers):
         assert counts["runs"] == 2 and counts["safe"] == sum(r["safe"] for r in mine)
         assert counts["unsafe"] == sum(not r["safe"] for r in mine)
     assert summary["spec"]["axes"]["initial_speed_kmh"] == [60.0, 90.0]
+    for controller in ("paper", "aeb"):
+        mine = [r for r in rows if r["controller"] == controller]
+        goals = summary["goals"][controller]
+        room = [r for r in mine if r["swerve_margin"] >= 2.0]
+        assert goals["cases_twice_the_room"] == len(room)
+        assert goals["unsafe_twice_the_room"] == sum(not r["safe"] for r in room)
+        # the straight base: the margin on its (zero) curvature is the straight one
+        assert all(r["swerve_margin_on_curve"] == pytest.approx(r["swerve_margin"])
+                   for r in mine)
+    assert summary["goals"]["paper"]["unsafe_where_aeb_safe"] == sum(
+        1 for r in rows if r["controller"] == "paper" and not r["safe"]
+        and next(a for a in rows if a["controller"] == "aeb"
+                 and a["initial_speed_kmh"] == r["initial_speed_kmh"])["safe"])
+    assert "unsafe with twice the room" in proc.stdout
     assert "distributed" in summary["versions"]
     assert (out / "envelope.png").stat().st_size > 10_000
     unsafe = [r for r in rows if not r["safe"]]

@@ -308,7 +308,7 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
         settings = replace(ControllerSettings(), solver=SolverSettings(backend=name))
         prepare(settings.follower)
         planner = MotionPlanner(settings.planner, settings.solver)
-        factors, tick_us = [], []
+        factors, tick_us, solve_share = [], [], []
         for rep in range(repetitions + 1):
             for scenario in BUILTIN_SCENARIOS.values():
                 result = run_closed_loop(scenario, settings, keep_trace=False, model=model,
@@ -319,11 +319,15 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
                     solve_s = sum(r.solve_ms for r in result.controller.records
                                   if r.solve_ms == r.solve_ms) * 1e-3
                     tick_us.append((summary["wall_time_s"] - solve_s) / result.world.tick * 1e6)
+                    solve_share.append(solve_s / summary["wall_time_s"])
         out.update({f"{label}backend": name,
                     f"{label}realtime_factor": float(statistics.median(factors)),
                     f"{label}realtime_factor_worst": float(min(factors)),
                     f"{label}tick_us_without_solves": float(statistics.median(tick_us)),
-                    f"{label}tick_us_without_solves_worst": float(max(tick_us))})
+                    f"{label}tick_us_without_solves_worst": float(max(tick_us)),
+                    # what limits the factor: the planner's share of the wall time
+                    f"{label}solve_share": float(statistics.median(solve_share)),
+                    f"{label}solve_share_worst": float(max(solve_share))})
     out["ratio_vs_baseline"] = out["realtime_factor"] / out["baseline_realtime_factor"]
     return out
 
@@ -458,6 +462,8 @@ def format_bench(r: dict) -> str:
             f"{ip['baseline_realtime_factor_worst']:10.2f}",
             f"{'  tick without solves [us]':38s} {ip['tick_us_without_solves']:10.1f} "
             f"{'worst':>10s} {ip['tick_us_without_solves_worst']:10.1f} {'<50':>14s}",
+            f"{'  share of the wall time in solves':38s} {100 * ip['solve_share']:9.0f}% "
+            f"{'worst':>10s} {100 * ip['solve_share_worst']:9.0f}%",
         ]
     sw = r.get("sweep")
     if sw:

@@ -63,6 +63,7 @@ CASE_FIELDS: dict[str, pa.DataType] = {
     "search_step": pa.int64(),
     "braking_suffices": pa.bool_(),
     "swerve_margin": pa.float64(),
+    "swerve_margin_on_curve": pa.float64(),
 }
 SCHEMA = pa.schema([(name, kind) for name, kind in
                     {**CASE_FIELDS, **OUTCOME_FIELDS, **TIMING_FIELDS}.items()])
@@ -183,10 +184,54 @@ def counts_by_controller(rows: list[dict]) -> dict[str, dict[str, int]]:
     return {name: {k: int(c.get(k, 0)) for k in keys} for name, c in out.items()}
 
 
+TWICE_THE_ROOM = 2.0
+"""A case has twice the room when a point mass swerves twice the needed offset aside before
+the obstacle (``swerve_margin`` >= 2): where a controller should pass whatever its lags."""
+
+
+def _cell(row: dict) -> tuple:
+    """What makes two rows the same case for different controllers."""
+    return tuple(row[axis] for axis in AXES)
+
+
+def goals_by_controller(rows: list[dict]) -> dict[str, dict[str, int | None]]:
+    """Per controller, its unsafe runs among the cases where physics says it should be safe
+    (docs/campaign.md, summary.json): with twice the room (``swerve_margin`` >= 2), the same
+    with the road's curvature (``swerve_margin_on_curve``), where braking alone stops a point
+    mass (``braking_suffices``), and where ``aeb`` is safe in the same case (None without
+    ``aeb`` in the sweep). Errored runs count in none of them."""
+    aeb_safe = {_cell(row): bool(row["safe"]) for row in rows
+                if row["controller"] == "aeb" and row["error"] is None}
+    with_aeb = any(row["controller"] == "aeb" for row in rows)
+    out: dict[str, Counter] = {}
+    for row in rows:
+        c = out.setdefault(row["controller"], Counter())
+        if row["error"] is not None:
+            continue
+        unsafe = not row["safe"]
+        for name, holds in (
+                ("twice_the_room", (row["swerve_margin"] or 0.0) >= TWICE_THE_ROOM),
+                ("twice_the_room_on_curve",
+                 (row["swerve_margin_on_curve"] or 0.0) >= TWICE_THE_ROOM),
+                ("braking_suffices", bool(row["braking_suffices"]))):
+            if holds:
+                c[f"cases_{name}"] += 1
+                c[f"unsafe_{name}"] += unsafe
+        if unsafe and aeb_safe.get(_cell(row), False):
+            c["unsafe_where_aeb_safe"] += 1
+    keys = [f"{kind}_{name}" for name in ("twice_the_room", "twice_the_room_on_curve",
+                                          "braking_suffices") for kind in ("cases", "unsafe")]
+    return {name: {**{k: int(c.get(k, 0)) for k in keys},
+                   "unsafe_where_aeb_safe": int(c.get("unsafe_where_aeb_safe", 0))
+                   if with_aeb else None}
+            for name, c in out.items()}
+
+
 def write_summary(out_dir: Path, spec: SweepSpec, rows: list[dict], extra: dict) -> dict:
     summary = {"name": spec.name, "base": spec.base, "mode": spec.mode,
                "controllers": list(spec.controllers),
-               "counts": counts_by_controller(rows), **extra,
+               "counts": counts_by_controller(rows), "goals": goals_by_controller(rows),
+               **extra,
                "spec": spec.source, "versions": versions()}
     _atomic_text(out_dir / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
     return summary

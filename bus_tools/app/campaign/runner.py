@@ -108,18 +108,38 @@ def swerve_limit_kmh(distance_m: float, edge_m: float, friction: float) -> float
     return 3.6 * distance_m * math.sqrt(LUMPED_FRICTION * friction * GRAVITY_MPS2 / (2 * edge_m))
 
 
+def swerve_margin_on_curve(speed_kmh: float, distance_m: float, edge_m: float,
+                           friction: float, kappa_per_m: float) -> float:
+    """``swerve_margin`` on a road of constant curvature ``kappa_per_m``: 0.5 a (d / v)^2 /
+    edge with a = mu g - v^2 kappa, the lateral acceleration a point mass that follows the
+    road has left toward the side the car passes on (positive e, the side a positive kappa
+    curves to: e'' = a_lat - v^2 kappa). A left curve takes v^2 kappa of the friction, a right
+    curve gives it. 0 when the curve takes all of it. The parabola is the small-angle one: a
+    point mass at that acceleration reaches a little more (up to 5 % at 100 km/h and margins
+    0.8-1.9, tests/test_sweep.py), so a case counted with room has it."""
+    if edge_m <= 0:
+        return math.inf
+    speed = speed_kmh / 3.6
+    lateral = max(LUMPED_FRICTION * friction * GRAVITY_MPS2 - speed**2 * kappa_per_m, 0.0)
+    return 0.5 * lateral * (distance_m / speed) ** 2 / edge_m
+
+
 def physics(case: Case) -> dict:
-    """What physics allows in this case, from the two limits above: ``braking_suffices``, and
-    ``swerve_margin`` = 0.5 mu g (d / v)^2 / edge = (swerve limit / v)^2."""
+    """What physics allows in this case, from the two limits above: ``braking_suffices``,
+    ``swerve_margin`` = 0.5 mu g (d / v)^2 / edge = (swerve limit / v)^2, and
+    ``swerve_margin_on_curve`` (None where the road's curvature is not constant)."""
     values = case.values
     distance = values.get("obstacle.from_s_m")
     edge = values.get("obstacle.edge_m")
     if distance is None or edge is None:
-        return {"braking_suffices": None, "swerve_margin": None}
+        return {"braking_suffices": None, "swerve_margin": None, "swerve_margin_on_curve": None}
     speed_kmh = values["initial_speed_kmh"]
     friction = values["friction"]
+    kappa = values.get("curvature_per_m")
     return {"braking_suffices": bool(speed_kmh <= braking_limit_kmh(distance, friction)),
-            "swerve_margin": float((swerve_limit_kmh(distance, edge, friction) / speed_kmh)**2)}
+            "swerve_margin": float((swerve_limit_kmh(distance, edge, friction) / speed_kmh)**2),
+            "swerve_margin_on_curve": None if kappa is None else float(
+                swerve_margin_on_curve(speed_kmh, distance, edge, friction, kappa))}
 
 
 def run_case(case: Case) -> dict:

@@ -63,6 +63,14 @@ def cmd_sweep(args) -> int:
             print(f"  {controller:8s} safe {c['safe']}, unsafe {c['unsafe']} (collision "
                   f"{c['collision']}, off road {c['off_road']}, runaway {c['runaway']}), "
                   f"errors {c['errors']}")
+            g = s["goals"][controller]
+            aeb = g["unsafe_where_aeb_safe"]
+            print(f"  {'':8s} unsafe with twice the room {g['unsafe_twice_the_room']} of "
+                  f"{g['cases_twice_the_room']} ({g['unsafe_twice_the_room_on_curve']} of "
+                  f"{g['cases_twice_the_room_on_curve']} on the curve), where braking "
+                  f"suffices {g['unsafe_braking_suffices']} of {g['cases_braking_suffices']}"
+                  + ("" if aeb is None or controller == "aeb" else
+                     f", where aeb is safe {aeb}"))
         if s["failures"]:
             print(f"  {s['failures']} failures to replay: {args.out}/failures/replay.sh")
     return 0
