@@ -13,7 +13,7 @@ import pytest
 pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
-SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "record",
+SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "reach", "record",
                "replay")
 
 

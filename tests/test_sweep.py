@@ -496,9 +496,9 @@ def test_a_dask_cluster_gives_the_same_results_even_when_a_worker_dies(aeb_refer
 
 @pytest.mark.slow
 def test_the_local_clusters_workers_start_without_the_trim_threshold_and_profiler():
-    from bus_tools.app.campaign.engine import _client
+    from bus_tools.app.campaign.engine import dask_client
     from bus_tools.host.allocator import TRIM_THRESHOLD_ENV
-    client, cluster = _client(None, 1)
+    client, cluster = dask_client(None, 1)
     try:
         import dask
         seen = client.run(lambda: (os.environ.get(TRIM_THRESHOLD_ENV),

@@ -5,6 +5,7 @@
     moose-hil scenarios  the built-in scenarios       moose-hil vcan   up | down | status
     moose-hil busload    bus load from the DBC        moose-hil bench  the benchmarks
     moose-hil record     the bus to log files         moose-hil replay a log against the plant
+    moose-hil sweep      the campaign                 moose-hil reach  could the car have passed
 
 Errors print ``error: ...`` and exit 1; ``--debug`` adds the traceback.
 """
@@ -16,13 +17,15 @@ import logging
 import sys
 
 from .commands import (bench as bench_command, busload as busload_command, ecu as ecu_command,
-                       plant as plant_command, record as record_command, replay as replay_command,
-                       run as run_command, scenarios as scenarios_command, sweep as sweep_command,
+                       plant as plant_command, reach as reach_command, record as record_command,
+                       replay as replay_command, run as run_command,
+                       scenarios as scenarios_command, sweep as sweep_command,
                        vcan as vcan_command)
 from .options import CliError
 
 COMMANDS = (run_command, plant_command, ecu_command, record_command, replay_command,
-            scenarios_command, vcan_command, busload_command, sweep_command, bench_command)
+            scenarios_command, vcan_command, busload_command, sweep_command, reach_command,
+            bench_command)
 """The subcommands, in the order ``moose-hil --help`` lists them."""
 
 

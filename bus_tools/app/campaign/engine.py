@@ -137,7 +137,7 @@ class _Bisection:
 
 
 # -- the engine -------------------------------------------------------------------------------
-def _client(scheduler: str | None, workers: int | None):
+def dask_client(scheduler: str | None, workers: int | None):
     """A Dask client: on ``scheduler``, else on a new local cluster (closed with the client)."""
     from distributed import Client, LocalCluster
     address = scheduler or os.environ.get(SCHEDULER_ENV)
@@ -175,7 +175,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     reused = store.load() if resume else 0
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    client, cluster = _client(scheduler, workers)
+    client, cluster = dask_client(scheduler, workers)
     cluster_start_s = time.perf_counter() - started
     dashboard = getattr(client, "dashboard_link", None)
     cases: dict[str, Case] = {}

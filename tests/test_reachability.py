@@ -1,0 +1,185 @@
+"""What the car could do: the search over the plant's own inputs (plant/reachability.py) and
+``moose-hil reach`` (docs/campaign.md, "Could the car have done it")."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from plant.params import VehicleParams
+from plant.reachability import (ReachSettings, ReachabilityError, _radau_coefficients,
+                                best_margin, replay_inputs, straight_braking_guess)
+from plant.scenario import Obstacle, Scenario
+
+COARSE = ReachSettings(intervals_before=16, intervals_span=4, intervals_after=12)
+
+
+def _collocation_step(z: float) -> float:
+    """x(h) / x(0) of the collocation on x' = lambda x, z = lambda h."""
+    c_mat, d_vec, _ = _radau_coefficients(3)
+    states = np.linalg.solve(c_mat[1:, 1:] - z * np.eye(3), -c_mat[1:, 0])
+    return d_vec[0] + d_vec[1:] @ states
+
+
+def test_the_collocation_is_radau_iia_of_order_five():
+    # Radau IIA with three stages: its stability function is the (2, 3) Pade approximant of
+    # exp(z), so the error is O(z^6), and it damps a stiff mode (the wheel spin) at any step
+    for z in (-0.2, -0.05, 0.1):
+        pade = (1 + 2 * z / 5 + z * z / 20) / (1 - 3 * z / 5 + 3 * z * z / 20 - z ** 3 / 60)
+        assert _collocation_step(z) == pytest.approx(pade, rel=1e-12)
+        assert abs(_collocation_step(z) - math.exp(z)) < abs(z) ** 6
+    assert abs(_collocation_step(-1e4)) < 1e-3
+
+
+def test_a_scenario_without_an_obstacle_is_refused():
+    with pytest.raises(ReachabilityError, match="needs an obstacle"):
+        best_margin(Scenario(name="empty road"))
+
+
+@pytest.mark.slow
+def test_the_paper_straight_road_passes_by_what_the_gap_allows():
+    # the paper's straight road, searched from braking straight into the moose: the search
+    # has to find the swerve itself. The margin is the least clearance to the moose and to
+    # both edges, so it can never exceed half the gap between the moose's edge and the far edge
+    scenario = Scenario(name="straight", initial_speed_kmh=90.0, road_half_width_m=2.5,
+                        obstacle=Obstacle(from_s_m=20.0, to_s_m=22.0, edge_m=1.3))
+    guess = straight_braking_guess(scenario)
+    assert guess.states[-1, 1] == 0.0  # the guess drives straight through the moose
+    result = best_margin(scenario, guess, COARSE)
+    gap_half = (scenario.road_half_width_m - 1.3) / 2
+    assert result.converged, result.status
+    assert 0.3 < result.margin_m <= gap_half + 1e-6
+    # the phases meet the obstacle's span, and the run ends nearly stopped
+    start, end, stop = result.phase_end_nodes
+    assert result.states[start, 0] == pytest.approx(20.0, abs=1e-6)
+    assert result.states[end, 0] == pytest.approx(22.0, abs=1e-6)
+    assert math.hypot(result.states[stop, 3], result.states[stop, 4]) <= 1.0 + 1e-6
+    # the inputs, flown open loop through the plant's 1 ms ticks, give the same run
+    judged = replay_inputs(scenario, result)
+    assert not judged["collision"] and not judged["off_road"]
+    assert judged["min_obstacle_clearance_m"] == pytest.approx(result.margin_m, abs=0.03)
+
+
+@pytest.mark.slow
+def test_no_trajectory_beats_the_friction_of_a_point_mass():
+    # 100 km/h with the moose 8 m ahead, edge 1.8 m: even a point mass at the highest peak
+    # friction of the tyres gets only 0.5 mu g t^2 sideways before the moose, so every
+    # trajectory hits it by at least the rest of the edge
+    scenario = Scenario(name="too close", initial_speed_kmh=100.0, road_half_width_m=2.5,
+                        obstacle=Obstacle(from_s_m=8.0, to_s_m=10.0, edge_m=1.8))
+    params = VehicleParams()
+    mu_peak = max(max(t.mux, t.muy) for t in params.tyres)
+    time_to_moose = 8.0 / scenario.initial_speed_mps  # an upper bound: the car slows down
+    point_mass = 0.5 * mu_peak * params.gravity_mps2 * time_to_moose ** 2
+    result = best_margin(scenario, straight_braking_guess(scenario), COARSE)
+    assert result.margin_m <= point_mass - 1.8 + 0.01
+    assert result.margin_m > -2.5  # it still swerves: the best is not straight braking
+    judged = replay_inputs(scenario, result)
+    assert judged["collision"]
+
+
+@pytest.mark.slow
+def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
+    # a goals cell (60 km/h, the moose 14 m ahead at edge 1.0 m, straight, half width 3.5):
+    # robust leaves the road by centimetres after the moose, where the car could have kept a
+    # metre from everything
+    scenario_file = tmp_path / "cell.toml"
+    scenario_file.write_text(
+        'name = "cell"\ninitial_speed_kmh = 60.0\nroad_half_width_m = 3.5\n'
+        '[obstacle]\nfrom_s_m = 14.0\nto_s_m = 16.0\nedge_m = 1.0\n')
+    answer = tmp_path / "reach.json"
+    done = subprocess.run([sys.executable, "-m", "bus_tools.app.cli", "reach",
+                           str(scenario_file), "--intervals", "32", "--json", str(answer)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(answer.read_text())
+    assert report["guess"] == "robust" and report["guess_safe"] is False
+    assert report["car_could"] and report["replay_safe"]
+    assert 0.5 < report["margin_m"] <= (3.5 - 1.0) / 2 + 1e-6
+    assert "the car can keep" in done.stdout and "searched from robust's run (unsafe" \
+        in done.stdout
+
+
+def test_reach_without_a_scenario_is_an_error(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "bus_tools.app.cli", "reach"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert "error: expected a scenario" in done.stderr
+    done = subprocess.run([sys.executable, "-m", "bus_tools.app.cli", "reach", "--sweep",
+                           str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert "expected a sweep's results" in done.stderr
+
+
+@pytest.mark.slow
+def test_reach_over_a_sweep_searches_each_unsafe_run_once(tmp_path):
+    import pyarrow.parquet as pq
+    # two goals cells for robust: the one above (unsafe, off the road by centimetres) and the
+    # same at 20 km/h less with the moose further (safe: nothing to search)
+    spec = tmp_path / "two.toml"
+    spec.write_text('name = "two"\nbase = "straight"\n[axes]\n'
+                    'initial_speed_kmh = [60.0]\n"obstacle.from_s_m" = [14.0, 26.0]\n'
+                    '"obstacle.edge_m" = [1.0]\nroad_half_width_m = [3.5]\n'
+                    '[run]\ncontroller = "robust"\n')
+    out = tmp_path / "out"
+    cli = [sys.executable, "-m", "bus_tools.app.cli"]
+    done = subprocess.run([*cli, "sweep", str(spec), "--out", str(out), "--workers", "1", "-q"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    unsafe = [r["run_index"] for r in rows if not r["safe"]]
+    assert len(unsafe) == 1 and len(rows) == 2
+    done = subprocess.run([*cli, "reach", "--sweep", str(out), "--workers", "1",
+                           "--intervals", "32"], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    searched = pq.read_table(out / "reach.parquet").to_pylist()
+    assert [r["run_index"] for r in searched] == unsafe
+    assert searched[0]["error"] is None and searched[0]["guess_safe"] is False
+    counts = json.loads((out / "reach.json").read_text())
+    assert counts["runs"] == counts["searched"] == 1
+    assert counts["car_could"] == int(searched[0]["car_could"]) == 1
+    assert "the car could be safe in 1, none found in 0" in done.stdout
+    # a controller the sweep did not run is named in the error
+    done = subprocess.run([*cli, "reach", "--sweep", str(out), "--controller", "paper"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "expected one of the sweep's robust" in done.stderr
+
+
+def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):
+    from dataclasses import replace as copy_with
+
+    import bus_tools.app.reach as reach_module
+    base = reach_module.ReachReport(
+        scenario="s", guess="", guess_safe=False, guess_clearance_m=-0.1, margin_m=0.0,
+        car_could=False, converged=True, status="Solve_Succeeded", iterations=10,
+        search_s=1.0, v_at_obstacle_kmh=50.0, replay_safe=False, replay_clearance_m=0.0,
+        replay_past_edge_m=0.0)
+    margins = {"robust": (-0.3, False), "paper": (-0.1, False), "braking": (0.2, True),
+               "aeb": (0.5, True)}
+    calls = []
+
+    def fake_reach_from(scenario, guess, settings_, settings, model):
+        calls.append(guess)
+        margin, could = margins[guess]
+        return copy_with(base, guess=guess, margin_m=margin, car_could=could,
+                         replay_safe=could, starts=f"{guess} {margin:+.3f}")
+
+    monkeypatch.setattr(reach_module, "reach_from", fake_reach_from)
+    # none confirmed until braking: every start tried, the confirmed one reported
+    report = reach_module.reach(None, guesses=("robust", "paper", "braking", "aeb"))
+    assert calls == ["robust", "paper", "braking"]  # stops at the first confirmed one
+    assert report.guess == "braking" and report.car_could
+    assert report.search_s == 3.0
+    assert report.starts == "robust -0.300; paper -0.100; braking +0.200"
+    # none confirmed at all: the largest margin; a start named twice is searched once
+    calls.clear()
+    report = reach_module.reach(None, guesses=("robust", "paper", "robust"))
+    assert calls == ["robust", "paper"] and report.guess == "paper"
+    assert report.margin_m == -0.1 and not report.car_could
+    with pytest.raises(reach_module.ReachError, match="at least one start"):
+        reach_module.reach(None, guesses=())
