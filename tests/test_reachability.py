@@ -183,3 +183,26 @@ def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):
     assert report.margin_m == -0.1 and not report.car_could
     with pytest.raises(reach_module.ReachError, match="at least one start"):
         reach_module.reach(None, guesses=())
+
+
+def test_the_answer_says_which_of_the_three_it_is():
+    from dataclasses import replace as copy_with
+
+    from bus_tools.app.commands.reach import _describe
+    from bus_tools.app.reach import ReachReport
+    report = ReachReport(
+        scenario="cell", guess="robust", guess_safe=False, guess_clearance_m=-0.11,
+        margin_m=0.35, car_could=True, converged=True, status="Solve_Succeeded",
+        iterations=133, search_s=38.0, v_at_obstacle_kmh=30.9, replay_safe=True,
+        replay_clearance_m=0.355, replay_past_edge_m=0.0, starts="robust +0.350")
+    lines = _describe(report)
+    assert lines[0] == "reach cell: the car can keep 0.35 m from the moose and the road's edges"
+    assert "robust's run (unsafe, clearance -0.11 m)" in lines[1]
+    assert "its inputs flown through the plant: safe, clearance 0.35 m" in lines[2]
+    unconfirmed = copy_with(report, car_could=False, replay_safe=False, margin_m=0.02)
+    assert "which its replay does not confirm" in _describe(unconfirmed)[0]
+    none = copy_with(report, car_could=False, replay_safe=False, margin_m=-0.184,
+                     guess="braking", guess_safe=None, guess_clearance_m=None)
+    assert _describe(none)[0] == ("reach cell: no safe trajectory found: the best one fails "
+                                  "by 0.18 m")
+    assert "searched from straight braking" in _describe(none)[1]
