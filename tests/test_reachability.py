@@ -117,38 +117,61 @@ def test_reach_without_a_scenario_is_an_error(tmp_path):
 
 
 @pytest.mark.slow
-def test_reach_over_a_sweep_searches_each_unsafe_run_once(tmp_path):
+def test_reach_over_a_sweep_searches_each_unsafe_run_and_keeps_them_when_killed(tmp_path):
+    import signal
+
     import pyarrow.parquet as pq
-    # two goals cells for robust: the one above (unsafe, off the road by centimetres) and the
-    # same at 20 km/h less with the moose further (safe: nothing to search)
-    spec = tmp_path / "two.toml"
-    spec.write_text('name = "two"\nbase = "straight"\n[axes]\n'
+    # four goals cells for robust at 60 km/h, edge 1.0 m, half width 3.5 m: with the moose
+    # 14 m ahead on the right curve and on the straight road it leaves the road by
+    # centimetres (unsafe), 26 m ahead braking alone stops it (safe: nothing to search)
+    spec = tmp_path / "four.toml"
+    spec.write_text('name = "four"\nbase = "straight"\n[axes]\n'
                     'initial_speed_kmh = [60.0]\n"obstacle.from_s_m" = [14.0, 26.0]\n'
-                    '"obstacle.edge_m" = [1.0]\nroad_half_width_m = [3.5]\n'
-                    '[run]\ncontroller = "robust"\n')
+                    '"obstacle.edge_m" = [1.0]\ncurvature_per_m = [-0.006, 0.0]\n'
+                    'road_half_width_m = [3.5]\n[run]\ncontroller = "robust"\n')
     out = tmp_path / "out"
     cli = [sys.executable, "-m", "bus_tools.app.cli"]
     done = subprocess.run([*cli, "sweep", str(spec), "--out", str(out), "--workers", "1", "-q"],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     rows = pq.read_table(out / "results.parquet").to_pylist()
-    unsafe = [r["run_index"] for r in rows if not r["safe"]]
-    assert len(unsafe) == 1 and len(rows) == 2
+    unsafe = sorted(r["run_index"] for r in rows if not r["safe"])
+    assert len(unsafe) == 2 and len(rows) == 4
+    # killed after its first run: that run is on disk, the counts say one of two
+    proc = subprocess.Popen([*cli, "reach", "--sweep", str(out), "--workers", "1",
+                             "--intervals", "32"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:
+            if line.strip().startswith("[1/2]"):
+                break
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    searched = pq.read_table(out / "reach.parquet").to_pylist()
+    assert len(searched) == 1 and searched[0]["run_index"] in unsafe
+    assert searched[0]["error"] is None and searched[0]["guess_safe"] is False
+    assert searched[0]["guess"] == "robust" and searched[0]["car_could"]
+    counts = json.loads((out / "reach.json").read_text())
+    assert (counts["runs"], counts["searched"], counts["car_could"]) == (2, 1, 1)
+    # to the end (the first unsafe run only)
     done = subprocess.run([*cli, "reach", "--sweep", str(out), "--workers", "1",
-                           "--intervals", "32"], capture_output=True, text=True, timeout=900)
+                           "--intervals", "32", "--limit", "1"], capture_output=True,
+                          text=True, timeout=900)
     assert done.returncode == 0, done.stderr
     searched = pq.read_table(out / "reach.parquet").to_pylist()
-    assert [r["run_index"] for r in searched] == unsafe
-    assert searched[0]["error"] is None and searched[0]["guess_safe"] is False
+    assert [r["run_index"] for r in searched] == unsafe[:1]
     counts = json.loads((out / "reach.json").read_text())
     assert counts["runs"] == counts["searched"] == 1
-    assert counts["car_could"] == int(searched[0]["car_could"]) == 1
-    assert "the car could be safe in 1, none found in 0" in done.stdout
+    assert counts["car_could"] == int(searched[0]["car_could"])
+    assert (f"the car could be safe in {counts['car_could']}, none found in "
+            f"{counts['none_found']}") in done.stdout
     # a controller the sweep did not run is named in the error
     done = subprocess.run([*cli, "reach", "--sweep", str(out), "--controller", "paper"],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "expected one of the sweep's robust" in done.stderr
-
 
 def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):
     from dataclasses import replace as copy_with

@@ -212,8 +212,8 @@ def reach_sweep(out_dir: Path, controller: str = "robust", *, workers: int | Non
                 scheduler: str | None = None, settings=None, limit: int | None = None,
                 on_row=None) -> dict:
     """Search every unsafe run of ``controller`` in the sweep at ``out_dir`` on Dask; writes
-    ``reach.parquet`` (a row per run) and ``reach.json`` (the counts), flushed also when
-    interrupted. Returns the counts."""
+    ``reach.parquet`` (a row per run) and ``reach.json`` (the counts) after every run, so
+    that an interrupted or killed command keeps what it did. Returns the counts."""
     from plant.reachability import ReachSettings
 
     from .campaign.engine import dask_client
@@ -224,19 +224,10 @@ def reach_sweep(out_dir: Path, controller: str = "robust", *, workers: int | Non
         cases = cases[:limit]
     rows: list[dict] = []
     started = time.perf_counter()
-    client, cluster = dask_client(scheduler, workers)
-    try:
-        from distributed import as_completed
-        futures = [client.submit(_reach_case, case, settings, pure=False) for case in cases]
-        for future in as_completed(futures):
-            row = future.result()
-            rows.append(row)
-            if on_row is not None:
-                on_row(row, len(rows), len(cases))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+
+    def flush() -> dict:
+        # after every row: a search takes a minute, so a killed command loses at most the
+        # rows still running
         rows.sort(key=lambda r: r["run_index"])
         if rows:
             import pyarrow as pa
@@ -245,10 +236,26 @@ def reach_sweep(out_dir: Path, controller: str = "robust", *, workers: int | Non
             pq.write_table(pa.Table.from_pylist(rows), partial)
             os.replace(partial, out_dir / REACH_RESULTS)  # never a half-written table
         counts = reach_counts(rows, len(cases))
-        counts["wall_time_s"] = time.perf_counter() - started
-        counts["controller"] = controller
-        counts["settings"] = asdict(settings)
+        counts.update(wall_time_s=time.perf_counter() - started, controller=controller,
+                      settings=asdict(settings))
         write_json(out_dir / REACH_SUMMARY, counts)
+        return counts
+
+    client, cluster = dask_client(scheduler, workers)
+    try:
+        from distributed import as_completed
+        futures = [client.submit(_reach_case, case, settings, pure=False) for case in cases]
+        for future in as_completed(futures):
+            row = future.result()
+            rows.append(row)
+            flush()
+            if on_row is not None:
+                on_row(row, len(rows), len(cases))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+        counts = flush()
     return counts
 
 

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
 from ..options import CliError, quiet_dask_logging, write_json
+
+
+def _terminate(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _describe(report) -> list[str]:
@@ -47,6 +52,10 @@ def cmd_reach(args) -> int:
                 raise CliError(f"--workers {args.workers}: expected at least 1")
             if not args.debug:
                 quiet_dask_logging()
+
+            # a SIGTERM (a batch system, `timeout`) ends it as Ctrl-C does: the rows done
+            # are on disk already, the cluster is closed on the way out
+            signal.signal(signal.SIGTERM, _terminate)
 
             def on_row(row, done, total) -> None:
                 if args.quiet:
