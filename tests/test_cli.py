@@ -13,8 +13,8 @@ import pytest
 pytestmark = pytest.mark.slow  # closed loops or processes (conftest.py)
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
-SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "reach", "record",
-               "replay")
+SUBCOMMANDS = ("run", "plant", "ecu", "scenarios", "vcan", "busload", "bench", "reach",
+               "record", "replay")
 
 
 def moose(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
