@@ -27,6 +27,7 @@ Pure maths: time is a decision variable here; no clock is read.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -97,9 +98,11 @@ class ReachResult:
         return 3.6 * math.hypot(row[_VX], row[_VY])
 
 
-def _radau_coefficients(degree: int) -> tuple[np.ndarray, np.ndarray, list[float]]:
+@functools.lru_cache(maxsize=None)
+def _radau_coefficients(degree: int) -> tuple[np.ndarray, np.ndarray, tuple[float, ...]]:
     """Collocation matrices for Radau IIA: C[j][r] the derivative of the r-th Lagrange
-    polynomial at point j, D[r] its value at 1 (the interval's end)."""
+    polynomial at point j, D[r] its value at 1 (the interval's end), and the points tau
+    (0 first). Computed once per degree (the interval function and the guess both need it)."""
     tau = [0.0] + ca.collocation_points(degree, "radau")
     c_mat = np.zeros((degree + 1, degree + 1))
     d_vec = np.zeros(degree + 1)
@@ -112,7 +115,9 @@ def _radau_coefficients(degree: int) -> tuple[np.ndarray, np.ndarray, list[float
         derivative = np.polyder(coeffs)
         for j in range(degree + 1):
             c_mat[j, r] = derivative(tau[j])
-    return c_mat, d_vec, tau
+    c_mat.setflags(write=False)  # shared by every caller (the cache)
+    d_vec.setflags(write=False)
+    return c_mat, d_vec, tuple(tau)
 
 
 def _kappa_expression(scenario: Scenario, s):
@@ -316,12 +321,8 @@ def _path(opti, point, phase, margin, width, obstacle, time_s) -> None:
 
 
 def _node_times(durations, counts) -> np.ndarray:
-    times = [0.0]
-    start = 0.0
-    for duration, count in zip(durations, counts):
-        times.extend(start + duration * (k + 1) / count for k in range(count))
-        start += duration
-    return np.asarray(times)
+    """The times of the nodes: 0, then each interval's end (its point at tau = 1)."""
+    return np.concatenate([[0.0], *_collocation_times(durations, counts, (1.0,))])
 
 
 def _collocation_times(durations, counts, tau) -> list[np.ndarray]:
