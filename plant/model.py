@@ -159,6 +159,9 @@ _WHEEL_STIFFNESS_TIMES_SPEED = 7400.0
 # 32-sub-step reference within 2e-4 in s, e, dpsi, vx, vy, r, delta down to 5 m/s, a test).
 _MAX_LAMBDA_H = 1.0
 SUBSTEP_CHOICES = (1, 2, 4, 8, 16, 32)
+# |vx| / dt above which one sub-step keeps lambda h <= _MAX_LAMBDA_H, 1e-9 above the exact
+# threshold so that the shortcut in PlantModel.tick never disagrees with substeps_for
+_ONE_SUBSTEP_SPEED_PER_S = _WHEEL_STIFFNESS_TIMES_SPEED / _MAX_LAMBDA_H * (1.0 + 1e-9)
 # Variants compiled to C (CasADi code generation + gcc, cached on disk): 5x faster than CasADi's
 # SX virtual machine. 32 sub-steps are only needed below about 0.5 m/s, after every run ends.
 COMPILED_SUBSTEPS = (1, 2, 4, 8, 16)
@@ -285,7 +288,14 @@ class PlantModel:
         kappa_in[0] = kappa
         dt_in[0] = dt_s
         friction_in[0] = friction
-        substeps = self.substeps_for(x_in.item(_VX), dt_s)
+        vx = x_in.item(_VX)
+        # one sub-step at speed, decided without the call: above this |vx| substeps_for gives
+        # 1 whatever the rounding (the bound is 1e-9 relative above the exact threshold)
+        if self.fixed_substeps is None and (vx if vx > 0.0 else -vx) > \
+                dt_s * _ONE_SUBSTEP_SPEED_PER_S:
+            substeps = 1
+        else:
+            substeps = self.substeps_for(vx, dt_s)
         evaluate = self._evaluate_by_substeps.get(substeps) or self._evaluator(substeps)
         evaluate()
         return x_next.copy(), y.copy()

@@ -86,6 +86,8 @@ class World:
                                    scenario.kappa_at(0.0), self.friction)
         except ValueError as exc:
             raise ScenarioError(f"scenario {scenario.name!r}: {exc}") from exc
+        self._kappa = scenario.curvature[0].kappa_per_m if len(scenario.curvature) == 1 \
+            else None
         self.u = np.zeros(N_INPUTS)
         self.y = self.model.outputs(self.x, self.u, scenario.kappa_at(0.0), self.friction)
         self.judge = Judge(scenario)
@@ -131,7 +133,10 @@ class World:
         # -0.0 included: min(high, v) is v only if v < high), a tenth of the calls' cost
         steer = steer_rate_radps if steer_rate_radps < MAX_STEER_RATE_RADPS \
             else MAX_STEER_RATE_RADPS
-        t_1, t_2, t_3, t_4 = (float(t) for t in brake_torque_nm[:4])
+        if type(brake_torque_nm) is tuple and len(brake_torque_nm) == 4:
+            t_1, t_2, t_3, t_4 = brake_torque_nm  # the follower's floats, as they are
+        else:
+            t_1, t_2, t_3, t_4 = (float(t) for t in brake_torque_nm[:4])
         t_1, t_2, t_3, t_4 = (t_1 if t_1 < 0.0 else 0.0, t_2 if t_2 < 0.0 else 0.0,
                               t_3 if t_3 < 0.0 else 0.0, t_4 if t_4 < 0.0 else 0.0)
         low = -MAX_BRAKE_TORQUE_NM
@@ -146,9 +151,10 @@ class World:
 
     def advance(self) -> None:
         """Integrate one tick under the held command and judge the new state."""
-        s = self.x.item(_S)
-        self.x, self.y = self.model.tick(self.x, self.u, self.scenario.kappa_at(s), self.dt_s,
-                                         self.friction)
+        kappa = self._kappa  # a road of one curvature: no look-up
+        if kappa is None:
+            kappa = self.scenario.kappa_at(self.x.item(_S))
+        self.x, self.y = self.model.tick(self.x, self.u, kappa, self.dt_s, self.friction)
         self.tick += 1
         self._sample = None
         x = self.x.tolist()  # Python floats: the judge's arithmetic is cheaper on them

@@ -11,6 +11,10 @@ from hypothesis import strategies as st
 
 from ecu.planner import Plan, PlannerParams, braking_plan, interpolate
 from ecu.safety import PlanMonitorParams, plan_bounds_at, plan_departure
+from dataclasses import fields
+
+from ecu.follower import Measurement
+from plant.model import _ONE_SUBSTEP_SPEED_PER_S, PlantModel
 from plant.scenario import BUILTIN_SCENARIOS
 from plant.world import MAX_BRAKE_TORQUE_NM, MAX_STEER_RATE_RADPS, World
 
@@ -114,10 +118,13 @@ def test_the_actuator_clamps_are_max_min_to_the_bit():
     for steer in EDGES:
         for torque in EDGES:
             torques = (torque, 0.0, -torque, np.float64(torque))
-            world.apply(steer, torques)
             expected = [max(-MAX_STEER_RATE_RADPS, min(MAX_STEER_RATE_RADPS, steer))] + [
                 max(-MAX_BRAKE_TORQUE_NM, min(0.0, float(t))) for t in torques]
-            assert [v.hex() for v in world.u.tolist()] == [float(v).hex() for v in expected]
+            # the follower's tuple of four, and any other sequence (its first four)
+            for given_torques in (torques, list(torques), np.array(torques),
+                                  (*torques, -1.0)):
+                world.apply(steer, given_torques)
+                assert [v.hex() for v in world.u.tolist()] == [float(v).hex() for v in expected]
 
 
 @given(x=st.lists(finite, min_size=15, max_size=15))
@@ -129,3 +136,31 @@ def test_the_sample_is_the_dataclass_built_as_usual(x):
     rebuilt = type(sample)(**{name: getattr(sample, name) for name in sample.__dict__})
     assert sample == rebuilt and hash(sample) == hash(rebuilt)
     assert sample.s == x[0] and sample.alpha == tuple(x[11:15])
+
+
+@settings(max_examples=300, deadline=None)
+@given(dt_s=st.floats(1e-5, 0.05), above=st.floats(0.0, 1e3), ulps=st.integers(1, 4))
+def test_the_ticks_one_substep_shortcut_is_substeps_for(dt_s, above, ulps):
+    """PlantModel.tick takes one sub-step without asking ``substeps_for`` above
+    |vx| = dt _ONE_SUBSTEP_SPEED_PER_S: there ``substeps_for`` says 1 too, at the threshold's
+    next floats included."""
+    model = PlantModel()
+    threshold = dt_s * _ONE_SUBSTEP_SPEED_PER_S
+    vx = threshold
+    for _ in range(ulps):
+        vx = math.nextafter(vx, math.inf)
+    for speed in (vx, vx + above):
+        assert model.substeps_for(speed, dt_s) == 1
+        assert model.substeps_for(-speed, dt_s) == 1
+    # and it is tight: just under it (where the stiffness estimate's 0.25 m/s floor is not
+    # what binds), more than one
+    if threshold * (1 - 1e-6) > 0.25:
+        assert model.substeps_for(threshold * (1 - 1e-6), dt_s) > 1
+
+
+def test_the_plants_sample_carries_every_field_of_the_ecus_measurement():
+    """The in-process loop hands the plant's sample to the controller as its measurement."""
+    world = World(BUILTIN_SCENARIOS["straight"])
+    sample = world.sample()
+    for field in fields(Measurement):
+        assert hasattr(sample, field.name), field.name

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 from ecu.constraints import ObstacleKnowledge, RoadKnowledge
 from ecu.controller import Controller, ControllerSettings
-from ecu.follower import Measurement
 from plant.model import PlantModel
 from plant.scenario import Scenario
 from plant.world import World
@@ -31,12 +30,6 @@ def road_knowledge(scenario: Scenario) -> RoadKnowledge:
     return RoadKnowledge(tuple(c.from_s_m for c in scenario.curvature),
                          tuple(c.kappa_per_m for c in scenario.curvature),
                          scenario.road_half_width_m, -scenario.road_half_width_m)
-
-
-def measurement_of(sample) -> Measurement:
-    return Measurement(dpsi=sample.dpsi, vx=sample.vx, vy=sample.vy, r=sample.r,
-                       delta=sample.delta, vx_dot=sample.vx_dot, vy_dot=sample.vy_dot,
-                       alpha=sample.alpha, fz=sample.fz)
 
 
 @dataclass
@@ -82,8 +75,8 @@ def run_closed_loop(scenario: Scenario, settings: ControllerSettings = Controlle
                 controller.set_obstacle(ObstacleKnowledge(obs.from_s_m, obs.to_s_m, obs.edge_m,
                                                           obs.speed_mps,
                                                           obs.measured_tick * dt_s))
-        out = controller.step(world.tick * world.tick_ns, sample.s, sample.e,
-                              measurement_of(sample), dt_s)
+        # the sample has every field of ecu.follower.Measurement: one object a tick, not two
+        out = controller.step(world.tick * world.tick_ns, sample.s, sample.e, sample, dt_s)
         world.apply(out.steer_rate_radps, out.brake_torque_nm)
         controller.after_output()  # a deferred trigger (ExecutionSettings.defer_trigger)
         if keep_trace:
