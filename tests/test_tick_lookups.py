@@ -4,16 +4,15 @@
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ecu.follower import Measurement
 from ecu.planner import Plan, PlannerParams, braking_plan, interpolate
 from ecu.safety import PlanMonitorParams, plan_bounds_at, plan_departure
-from dataclasses import fields
-
-from ecu.follower import Measurement
 from plant.model import _ONE_SUBSTEP_SPEED_PER_S, PlantModel
 from plant.scenario import BUILTIN_SCENARIOS
 from plant.world import MAX_BRAKE_TORQUE_NM, MAX_STEER_RATE_RADPS, World
