@@ -173,6 +173,7 @@ def test_reach_over_a_sweep_searches_each_unsafe_run_and_keeps_them_when_killed(
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "expected one of the sweep's robust" in done.stderr
 
+
 def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):
     from dataclasses import replace as copy_with
 
