@@ -43,7 +43,8 @@ class FollowerParams:
     lambda_max: float = 2.0
     """Saturation of the Lagrange multiplier lambda (24)."""
     step_s: float = 0.05
-    """Step size S of the lambda update (24)."""
+    """Step size S of the lambda update (24) (Table 4; ``robust``: 0.005,
+    ``ecu.variants.ROBUST_LAMBDA_STEP``)."""
     eps: float = 1.0 / 3900.0
     """Gain epsilon of the lambda update, 1/Izz."""
     b_star_front: float = 3.2931

@@ -69,7 +69,9 @@ class PlannerParams:
     gravity_mps2: float = 9.81
     """g."""
     replan_distance_m: float = 2.0
-    """A new plan every this many metres; also the lead distance of the start-state prediction."""
+    """A new plan every this many metres (Section 7; ``robust``: 1 m,
+    ``ecu.variants.ROBUST_REPLAN_DISTANCE_M``); also the lead distance of the start-state
+    prediction, and the distance whose driving time is a plan's budget."""
     c_bound: float = 1e6
     """Weight of the exact (L1) penalty on violations of (12c) in the best-effort problem
     (beyond the paper; docs/controller.md): per metre and node. Far above what the

@@ -7,10 +7,11 @@
 - ``robust``: the paper's, but braking alone where it stops the car short of the obstacle, the
   first plan from detection instead of after 2 m of straight braking (in lockstep and in
   process), a wider margin (10a) from the road's far edge (``ROBUST_ROAD_MARGIN_M``), a
-  higher saturation of the follower's yaw moment (34a) (``ROBUST_YAW_MOMENT_LIMIT_SCALE``)
-  and the steering wheel held from the hand-over to straight-line braking on
-  (``ControllerSettings.handover_hold_steering``) (docs/controller.md, the controller
-  variants).
+  higher saturation of the follower's yaw moment (34a) (``ROBUST_YAW_MOMENT_LIMIT_SCALE``),
+  the steering wheel held from the hand-over to straight-line braking on
+  (``ControllerSettings.handover_hold_steering``), a plan every 1 m instead of every 2 m
+  (``ROBUST_REPLAN_DISTANCE_M``) and a smaller step S of the yaw-moment multiplier (24)
+  (``ROBUST_LAMBDA_STEP``) (docs/controller.md, the controller variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -45,6 +46,17 @@ ROBUST_YAW_MOMENT_LIMIT_SCALE = 1.5
 the car to turn, with Mz_des at that limit. Chosen on the goals grid among 1.5 and 2."""
 
 
+ROBUST_REPLAN_DISTANCE_M = 1.0
+"""``robust``'s distance between plan starts (``PlannerParams.replan_distance_m``; the paper
+replans every 2 m, Section 7): each plan starts from the measured state, so the car's lag
+behind the last plan is taken in twice as often. Chosen on the goals grid together with
+``ROBUST_LAMBDA_STEP``: either alone trades cells both ways."""
+ROBUST_LAMBDA_STEP = 0.005
+"""``robust``'s step S of the yaw-moment multiplier (24) (``FollowerParams.step_s``; Table 4:
+0.05). With it the car reverses its lateral acceleration faster (the time to 90 % of a reversal
+110 ms shorter, the README's lag analysis). Chosen on the goals grid among 0.005 and 0.02."""
+
+
 class VariantError(ValueError):
     """An unknown controller kind or a friction estimate out of range."""
 
@@ -53,9 +65,12 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
                         base: ControllerSettings | None = None) -> ControllerSettings:
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the
     friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged); ``robust``
-    also gets ``ROBUST_ROAD_MARGIN_M`` and ``ROBUST_YAW_MOMENT_LIMIT_SCALE`` where ``base``
-    leaves the paper's values, and ``handover_hold_steering``."""
+    also gets ``ROBUST_ROAD_MARGIN_M``, ``ROBUST_YAW_MOMENT_LIMIT_SCALE``,
+    ``ROBUST_REPLAN_DISTANCE_M`` and ``ROBUST_LAMBDA_STEP`` where ``base`` leaves the paper's
+    values, and ``handover_hold_steering``."""
     from .controller import ControllerSettings
+    from .follower import FollowerParams
+    from .planner import PlannerParams
     base = base if base is not None else ControllerSettings()
     if kind not in CONTROLLER_KINDS:
         raise VariantError(f"controller {kind!r}: expected one of {', '.join(CONTROLLER_KINDS)}")
@@ -74,6 +89,10 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
             planner = replace(planner, road_margin_m=ROBUST_ROAD_MARGIN_M)
         if follower.yaw_moment_limit_scale == 1.0:
             follower = replace(follower, yaw_moment_limit_scale=ROBUST_YAW_MOMENT_LIMIT_SCALE)
+        if planner.replan_distance_m == PlannerParams().replan_distance_m:
+            planner = replace(planner, replan_distance_m=ROBUST_REPLAN_DISTANCE_M)
+        if follower.step_s == FollowerParams().step_s:
+            follower = replace(follower, step_s=ROBUST_LAMBDA_STEP)
         settings = replace(settings, planner=planner, follower=follower,
                            handover_hold_steering=True)
     return settings

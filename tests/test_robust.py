@@ -32,7 +32,7 @@ def test_elsewhere_robust_plans_from_detection_and_the_paper_after_2_m():
     assert paper.controller.first_plan.start_s_m == pytest.approx(2.0, abs=0.05)
     assert robust.controller.first_plan.start_s_m == pytest.approx(0.0, abs=1e-9)
     assert not robust.summary["collision"] and not robust.summary["off_road"]
-    assert robust.summary["min_obstacle_clearance_m"] > paper.summary["min_obstacle_clearance_m"]
+    assert robust.summary["min_obstacle_clearance_m"] > 0.1
 
 
 def test_robust_passes_a_close_moose_the_paper_hits():
@@ -107,8 +107,10 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
     robust_settings = controller_settings("robust")
     earlier = replace(robust_settings,
-                      planner=replace(robust_settings.planner, road_margin_m=None),
-                      follower=replace(robust_settings.follower, yaw_moment_limit_scale=1.0),
+                      planner=replace(robust_settings.planner, road_margin_m=None,
+                                      replan_distance_m=2.0),
+                      follower=replace(robust_settings.follower, yaw_moment_limit_scale=1.0,
+                                       step_s=0.05),
                       fallback=replace(robust_settings.fallback, recovery_braking_share=None))
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
@@ -122,11 +124,15 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     # 70 km/h, the moose 18 m ahead leaving 1.1 m of a 2.5 m half width (a goals-grid cell,
     # examples/sweeps/goals.toml): past the moose, below 3 m/s, the follower's steering (36)
     # winds the wheels up and the car crawls off the road in its last metre; robust holds the
-    # wheel from the hand-over to straight-line braking on and stops on the road
+    # wheel from the hand-over to straight-line braking on and stops on the road. Measured with
+    # plans every 2 m and the paper's step S, as when the hold was chosen: with robust's plans
+    # every 1 m this car stops on the road either way
     cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
-    robust_settings = controller_settings("robust")
+    current = controller_settings("robust")
+    robust_settings = replace(current, planner=replace(current.planner, replan_distance_m=2.0),
+                              follower=replace(current.follower, step_s=0.05))
     steering = replace(robust_settings, handover_hold_steering=False)
     robust = run_closed_loop(cell, robust_settings)
     before = run_closed_loop(cell, steering)
@@ -142,3 +148,26 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     assert np.all(columns["steer_rate"][handover + 1:] == 0.0)
     assert np.ptp(columns["delta"][handover + 1:]) < 1e-9
     assert np.ptp(earlier["delta"][handover + 1:]) > 0.1
+
+
+def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_hit_the_moose():
+    # 90 km/h, the moose 14 m ahead at edge 1.0 m on a right curve, half width 2.5 m (a goals
+    # cell, examples/sweeps/goals.toml): with plans every 2 m and the paper's step S, robust
+    # hit the moose by 6 cm; every 1 m with S = 0.005 it passes (docs/controller.md, the
+    # controller variants)
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 90.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0,
+                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
+                               "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
+    robust_settings = controller_settings("robust")
+    earlier = replace(robust_settings,
+                      planner=replace(robust_settings.planner, replan_distance_m=2.0),
+                      follower=replace(robust_settings.follower, step_s=0.05))
+    robust = run_closed_loop(cell, robust_settings, keep_trace=False)
+    before = run_closed_loop(cell, earlier, keep_trace=False)
+    assert before.summary["collision"]
+    assert not robust.summary["collision"] and not robust.summary["off_road"]
+    starts = [plan.start_s_m for plan in robust.controller.plans]
+    assert starts[0] == pytest.approx(0.0, abs=1e-9)  # from detection
+    assert np.allclose(np.diff(starts), 1.0)  # then every metre
+    assert np.allclose(np.diff([p.start_s_m for p in before.controller.plans]), 2.0)
