@@ -9,10 +9,21 @@ import numpy as np
 import pytest
 
 from bus_tools.app.closed_loop import run_closed_loop
+from ecu.follower import FollowerParams
+from ecu.planner import PlannerParams
 from ecu.variants import controller_settings
 from plant.scenario import BUILTIN_SCENARIOS, scenario_from_dict
 
 pytestmark = pytest.mark.slow
+
+
+def _plans_every_2_m(settings):
+    """``settings`` with the paper's plan every 2 m and its step S (24): ``robust`` as it was
+    before changes 6 and 7 (docs/controller.md, the controller variants)."""
+    return replace(settings,
+                   planner=replace(settings.planner,
+                                   replan_distance_m=PlannerParams().replan_distance_m),
+                   follower=replace(settings.follower, step_s=FollowerParams().step_s))
 
 
 def test_where_braking_alone_stops_short_robust_only_brakes():
@@ -106,12 +117,10 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
     robust_settings = controller_settings("robust")
-    earlier = replace(robust_settings,
-                      planner=replace(robust_settings.planner, road_margin_m=None,
-                                      replan_distance_m=2.0),
-                      follower=replace(robust_settings.follower, yaw_moment_limit_scale=1.0,
-                                       step_s=0.05),
-                      fallback=replace(robust_settings.fallback, recovery_braking_share=None))
+    two_m = _plans_every_2_m(robust_settings)
+    earlier = replace(two_m, planner=replace(two_m.planner, road_margin_m=None),
+                      follower=replace(two_m.follower, yaw_moment_limit_scale=1.0),
+                      fallback=replace(two_m.fallback, recovery_braking_share=None))
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["max_past_edge_m"] > 2.2
@@ -130,9 +139,7 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
-    current = controller_settings("robust")
-    robust_settings = replace(current, planner=replace(current.planner, replan_distance_m=2.0),
-                              follower=replace(current.follower, step_s=0.05))
+    robust_settings = _plans_every_2_m(controller_settings("robust"))
     steering = replace(robust_settings, handover_hold_steering=False)
     robust = run_closed_loop(cell, robust_settings)
     before = run_closed_loop(cell, steering)
@@ -160,9 +167,7 @@ def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_h
                                "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
                                "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
     robust_settings = controller_settings("robust")
-    earlier = replace(robust_settings,
-                      planner=replace(robust_settings.planner, replan_distance_m=2.0),
-                      follower=replace(robust_settings.follower, step_s=0.05))
+    earlier = _plans_every_2_m(robust_settings)
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["collision"]
