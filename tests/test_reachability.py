@@ -85,14 +85,13 @@ def test_no_trajectory_beats_the_friction_of_a_point_mass():
 
 @pytest.mark.slow
 def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
-    # a goals cell (60 km/h, the moose 14 m ahead at edge 1.0 m, right curve, half width 2.5):
-    # robust leaves the road by centimetres after the moose, where the car could have kept
-    # 0.75 m from everything
+    # a goals cell (90 km/h, the moose 18 m ahead at edge 1.0 m, left curve, half width 2.5):
+    # robust hits the moose by 2 cm, where the car could have kept 0.2 m from everything
     scenario_file = tmp_path / "cell.toml"
     scenario_file.write_text(
-        'name = "cell"\ninitial_speed_kmh = 60.0\nroad_half_width_m = 2.5\n'
-        '[[curvature]]\nfrom_s_m = 0.0\nkappa_per_m = -0.006\n'
-        '[obstacle]\nfrom_s_m = 14.0\nto_s_m = 16.0\nedge_m = 1.0\n')
+        'name = "cell"\ninitial_speed_kmh = 90.0\nroad_half_width_m = 2.5\n'
+        '[[curvature]]\nfrom_s_m = 0.0\nkappa_per_m = 0.006\n'
+        '[obstacle]\nfrom_s_m = 18.0\nto_s_m = 20.0\nedge_m = 1.0\n')
     answer = tmp_path / "reach.json"
     done = subprocess.run([sys.executable, "-m", "bus_tools.app.cli", "reach",
                            str(scenario_file), "--intervals", "32", "--json", str(answer)],
@@ -101,7 +100,7 @@ def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
     report = json.loads(answer.read_text())
     assert report["guess"] == "robust" and report["guess_safe"] is False
     assert report["car_could"] and report["replay_safe"]
-    assert 0.5 < report["margin_m"] <= (2.5 - 1.0) / 2 + 1e-6
+    assert 0.1 < report["margin_m"] <= (2.5 - 1.0) / 2 + 1e-6
     assert "the car can keep" in done.stdout and "searched from robust's run (unsafe" \
         in done.stdout
 
@@ -122,13 +121,13 @@ def test_reach_over_a_sweep_searches_each_unsafe_run_and_keeps_them_when_killed(
     import signal
 
     import pyarrow.parquet as pq
-    # four goals cells for robust at 60 km/h with the moose 14 m ahead on the right curve:
-    # at edge 1.0 m and half width 2.5 m, and at edge 1.4 m and half width 3.5 m, it leaves
-    # the road by centimetres (unsafe); in the other two it passes (safe: nothing to search)
+    # four goals cells for robust at 90 km/h with the moose 18 m ahead at edge 1.0 m: on the
+    # left curve it hits the moose by 1-2 cm (unsafe), on the straight road it passes (safe:
+    # nothing to search)
     spec = tmp_path / "four.toml"
     spec.write_text('name = "four"\nbase = "straight"\n[axes]\n'
-                    'initial_speed_kmh = [60.0]\n"obstacle.from_s_m" = [14.0]\n'
-                    '"obstacle.edge_m" = [1.0, 1.4]\ncurvature_per_m = [-0.006]\n'
+                    'initial_speed_kmh = [90.0]\n"obstacle.from_s_m" = [18.0]\n'
+                    '"obstacle.edge_m" = [1.0]\ncurvature_per_m = [0.0, 0.006]\n'
                     'road_half_width_m = [2.5, 3.5]\n[run]\ncontroller = "robust"\n')
     out = tmp_path / "out"
     cli = [sys.executable, "-m", "bus_tools.app.cli"]
@@ -173,6 +172,48 @@ def test_reach_over_a_sweep_searches_each_unsafe_run_and_keeps_them_when_killed(
     done = subprocess.run([*cli, "reach", "--sweep", str(out), "--controller", "paper"],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "expected one of the sweep's robust" in done.stderr
+
+
+def test_reach_over_a_sweep_can_search_one_goals_cases_only(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from bus_tools.app.campaign.spec import grid_cases, parse_spec
+    from bus_tools.app.reach import ReachError, unsafe_cases
+    spec = parse_spec({"name": "goals", "base": "straight",
+                       "axes": {"initial_speed_kmh": [60.0, 70.0, 80.0, 90.0]},
+                       "run": {"controller": ["robust", "aeb"]}})
+    # per speed: robust's verdict, its swerve margins (straight, on the curve), braking alone
+    made = {60.0: (False, 3.0, 1.5, True), 70.0: (False, 2.5, 2.5, False),
+            80.0: (False, 1.0, 1.0, False), 90.0: (True, 3.0, 3.0, False)}
+    rows = []
+    for case in grid_cases(spec):
+        speed = case.values["initial_speed_kmh"]
+        unsafe_robust, margin, on_curve, braking = made[speed]
+        rows.append({"initial_speed_kmh": speed, "controller": case.controller,
+                     "run_index": case.index, "run_key": case.run_key,
+                     "search_cell": -1, "search_step": -1, "error": None,
+                     "safe": case.controller == "aeb" or unsafe_robust,
+                     "swerve_margin": margin, "swerve_margin_on_curve": on_curve,
+                     "braking_suffices": braking})
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "results.parquet")
+    (tmp_path / "summary.json").write_text(json.dumps({"spec": spec.source}))
+
+    def speeds(goal):
+        return [case.values["initial_speed_kmh"]
+                for case in unsafe_cases(tmp_path, "robust", goal)]
+    assert speeds(None) == [60.0, 70.0, 80.0]
+    assert speeds("twice_the_room") == [60.0, 70.0]
+    assert speeds("twice_the_room_on_curve") == [70.0]
+    assert speeds("braking_suffices") == [60.0]
+    assert speeds(None) and not unsafe_cases(tmp_path, "aeb", None)
+    with pytest.raises(ReachError, match="goal 'twice': expected one of twice_the_room"):
+        unsafe_cases(tmp_path, "robust", "twice")
+    done = subprocess.run([sys.executable, "-m", "bus_tools.app.cli", "reach", "straight",
+                           "--goal", "braking_suffices"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1
+    assert "error: --goal braking_suffices: expected --sweep DIR with it" in done.stderr
 
 
 def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):

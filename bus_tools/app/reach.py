@@ -174,11 +174,15 @@ def _reach_case(case, settings) -> dict:
     return row
 
 
-def unsafe_cases(out_dir: Path, controller: str) -> list:
-    """The sweep's unsafe runs of ``controller``, rebuilt as the cases that ran them."""
+def unsafe_cases(out_dir: Path, controller: str, goal: str | None = None) -> list:
+    """The sweep's unsafe runs of ``controller``, rebuilt as the cases that ran them; with
+    ``goal`` (a name of ``campaign.results.GOALS``) only those in that goal's cases."""
     import pyarrow.parquet as pq
 
+    from .campaign.results import GOALS
     from .campaign.spec import SweepSpecError, make_case, parse_spec
+    if goal is not None and goal not in GOALS:
+        raise ReachError(f"goal {goal!r}: expected one of {', '.join(GOALS)}")
     results = out_dir / "results.parquet"
     summary_path = out_dir / "summary.json"
     if not results.exists() or not summary_path.exists():
@@ -197,6 +201,8 @@ def unsafe_cases(out_dir: Path, controller: str) -> list:
     for row in pq.read_table(results).to_pylist():
         if row["controller"] != controller or row["safe"] or row["error"] is not None:
             continue
+        if goal is not None and not GOALS[goal](row):
+            continue
         cell = {name: row[name] for name in dict.fromkeys(names)}
         case = make_case(spec, row["run_index"], cell, controller, row["search_cell"],
                          row["search_step"])
@@ -210,7 +216,7 @@ def unsafe_cases(out_dir: Path, controller: str) -> list:
 
 def reach_sweep(out_dir: Path, controller: str = "robust", *, workers: int | None = None,
                 scheduler: str | None = None, settings=None, limit: int | None = None,
-                on_row=None) -> dict:
+                goal: str | None = None, on_row=None) -> dict:
     """Search every unsafe run of ``controller`` in the sweep at ``out_dir`` on Dask; writes
     ``reach.parquet`` (a row per run) and ``reach.json`` (the counts) after every run, so
     that an interrupted or killed command keeps what it did. Returns the counts."""
@@ -219,7 +225,7 @@ def reach_sweep(out_dir: Path, controller: str = "robust", *, workers: int | Non
     from .campaign.engine import dask_client
     settings = settings or ReachSettings()
     out_dir = Path(out_dir)
-    cases = unsafe_cases(out_dir, controller)
+    cases = unsafe_cases(out_dir, controller, goal)
     if limit is not None:
         cases = cases[:limit]
     rows: list[dict] = []
@@ -237,7 +243,7 @@ def reach_sweep(out_dir: Path, controller: str = "robust", *, workers: int | Non
             os.replace(partial, out_dir / REACH_RESULTS)  # never a half-written table
         counts = reach_counts(rows, len(cases))
         counts.update(wall_time_s=time.perf_counter() - started, controller=controller,
-                      settings=asdict(settings))
+                      goal=goal, settings=asdict(settings))
         write_json(out_dir / REACH_SUMMARY, counts)
         return counts
 

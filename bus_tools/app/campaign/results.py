@@ -194,6 +194,16 @@ def _cell(row: dict) -> tuple:
     return tuple(row[axis] for axis in AXES)
 
 
+GOALS = {
+    "twice_the_room": lambda row: (row["swerve_margin"] or 0.0) >= TWICE_THE_ROOM,
+    "twice_the_room_on_curve": lambda row: (row["swerve_margin_on_curve"] or 0.0)
+    >= TWICE_THE_ROOM,
+    "braking_suffices": lambda row: bool(row["braking_suffices"]),
+}
+"""The cases where physics says a controller should be safe, by name (the goals of
+docs/campaign.md): each a test of a results row."""
+
+
 def goals_by_controller(rows: list[dict]) -> dict[str, dict[str, int | None]]:
     """Per controller, its unsafe runs among the cases where physics says it should be safe
     (docs/campaign.md, summary.json): with twice the room (``swerve_margin`` >= 2), the same
@@ -209,18 +219,13 @@ def goals_by_controller(rows: list[dict]) -> dict[str, dict[str, int | None]]:
         if row["error"] is not None:
             continue
         unsafe = not row["safe"]
-        for name, holds in (
-                ("twice_the_room", (row["swerve_margin"] or 0.0) >= TWICE_THE_ROOM),
-                ("twice_the_room_on_curve",
-                 (row["swerve_margin_on_curve"] or 0.0) >= TWICE_THE_ROOM),
-                ("braking_suffices", bool(row["braking_suffices"]))):
-            if holds:
+        for name, holds in GOALS.items():
+            if holds(row):
                 c[f"cases_{name}"] += 1
                 c[f"unsafe_{name}"] += unsafe
         if unsafe and aeb_safe.get(_cell(row), False):
             c["unsafe_where_aeb_safe"] += 1
-    keys = [f"{kind}_{name}" for name in ("twice_the_room", "twice_the_room_on_curve",
-                                          "braking_suffices") for kind in ("cases", "unsafe")]
+    keys = [f"{kind}_{name}" for name in GOALS for kind in ("cases", "unsafe")]
     return {name: {**{k: int(c.get(k, 0)) for k in keys},
                    "unsafe_where_aeb_safe": int(c.get("unsafe_where_aeb_safe", 0))
                    if with_aeb else None}

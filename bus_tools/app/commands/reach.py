@@ -9,6 +9,11 @@ from pathlib import Path
 from ..options import CliError, quiet_dask_logging, write_json
 
 
+_GOAL_WORDS = {"twice_the_room": "with twice the room",
+               "twice_the_room_on_curve": "with twice the room on the curve",
+               "braking_suffices": "where braking alone suffices"}
+
+
 def _terminate(signum, frame) -> None:
     raise KeyboardInterrupt
 
@@ -68,8 +73,10 @@ def cmd_reach(args) -> int:
 
             counts = reach_sweep(Path(args.sweep), args.controller, workers=args.workers,
                                  scheduler=args.scheduler, settings=settings,
-                                 limit=args.limit, on_row=on_row)
-            print(f"reach {args.sweep} ({args.controller}): of {counts['runs']} unsafe runs "
+                                 limit=args.limit, goal=args.goal, on_row=on_row)
+            where = "" if args.goal is None else f" {_GOAL_WORDS[args.goal]}"
+            print(f"reach {args.sweep} ({args.controller}): of {counts['runs']} unsafe runs"
+                  f"{where} "
                   f"searched {counts['searched']}, the car could be safe in "
                   f"{counts['car_could']}, none found in {counts['none_found']}, errors "
                   f"{counts['errors']}; {counts['wall_time_s']:.0f} s -> {args.sweep}/"
@@ -77,6 +84,8 @@ def cmd_reach(args) -> int:
             if args.json:
                 write_json(args.json, counts)
             return 0
+        if args.goal is not None:
+            raise CliError(f"--goal {args.goal}: expected --sweep DIR with it")
         if not args.scenario:
             raise CliError("expected a scenario (a built-in name or a TOML file) or --sweep DIR")
         guesses = DEFAULT_STARTS if args.guess == "all" else (args.guess,)
@@ -92,6 +101,7 @@ def cmd_reach(args) -> int:
 
 def add_parser(sub) -> None:
     """``moose-hil reach`` and its options."""
+    from bus_tools.app.campaign.results import GOALS
     from bus_tools.app.reach import GUESS_CHOICES
     reach = sub.add_parser(
         "reach", help="could the car have been safe: the best avoidance of the car model "
@@ -107,6 +117,10 @@ def add_parser(sub) -> None:
     reach.add_argument("--controller", default="robust",
                        help="with --sweep: whose unsafe runs (default: robust)")
     reach.add_argument("--limit", type=int, metavar="N", help="with --sweep: the first N only")
+    reach.add_argument("--goal", choices=tuple(GOALS),
+                       help="with --sweep: only the unsafe runs in this goal's cases (twice "
+                            "the room to swerve, the same counted on the curve, or braking "
+                            "alone suffices; summary.json's goals)")
     reach.add_argument("--workers", type=int, metavar="N",
                        help="with --sweep: worker processes (default: one per core)")
     reach.add_argument("--scheduler", metavar="tcp://HOST:PORT",
