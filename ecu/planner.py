@@ -60,6 +60,12 @@ class PlannerParams:
     """Lower bound of the velocity angle sigma to the path."""
     sigma_max_rad: float = math.pi / 2 - 0.1
     """Upper bound of sigma."""
+    heading_limit_rad: float | None = None
+    """Beyond the paper (``robust``): |sigma| <= this at every node, on top of (12g), widened
+    to the start's |sigma| when the car is already beyond it (so that a start never makes (12)
+    infeasible). The particle (8) turns its velocity by a_perp alone; the car must yaw first,
+    and cannot take back in time a steep heading that a late swerve at low speed plans
+    (docs/controller.md, the controller variants). None: (12g) alone, as the paper."""
     c_e: float = 1e4
     """Weight of the margin penalties."""
     c_mu: float = 1e10
@@ -676,8 +682,12 @@ class MotionPlanner:
         if not soft:
             lbx[nlp.ix[:, 0]] = emin                                            # (12c)
             ubx[nlp.ix[:, 0]] = emax
-        lbx[nlp.ix[:, 1]] = p.sigma_min_rad                                     # (12g)
-        ubx[nlp.ix[:, 1]] = p.sigma_max_rad
+        sigma_low, sigma_high = p.sigma_min_rad, p.sigma_max_rad                # (12g)
+        if p.heading_limit_rad is not None:
+            limit = max(p.heading_limit_rad, abs(float(start_state[1])))
+            sigma_low, sigma_high = max(sigma_low, -limit), min(sigma_high, limit)
+        lbx[nlp.ix[:, 1]] = sigma_low
+        ubx[nlp.ix[:, 1]] = sigma_high
         lbx[nlp.ix[:, 2]] = p.w_min_m2ps2
         ubx[nlp.iu[:, 0]] = 0.0                                                 # (12f) av <= 0
         lbx[nlp.imu] = -self._mu_offset                                         # mu >= 0

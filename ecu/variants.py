@@ -55,6 +55,12 @@ ROBUST_LAMBDA_STEP = 0.005
 """``robust``'s step S of the yaw-moment multiplier (24) (``FollowerParams.step_s``; Table 4:
 0.05). With it the car reverses its lateral acceleration faster (the time to 90 % of a reversal
 110 ms shorter, the README's lag analysis). Chosen on the goals grid among 0.005 and 0.02."""
+ROBUST_HEADING_LIMIT_RAD = 0.3
+"""``robust``'s bound on the plan's velocity angle to the road, |sigma| (``PlannerParams.
+heading_limit_rad``; the paper's (12g) allows pi / 2 - 0.1): braking first and swerving late at
+low speed, the plans turned the car to 0.5 rad, which it could not take back before the far
+edge. Chosen on the goals grid among 0.2 and 0.3 (docs/controller.md, the controller
+variants)."""
 
 
 class VariantError(ValueError):
@@ -66,8 +72,8 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the
     friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged); ``robust``
     also gets ``ROBUST_ROAD_MARGIN_M``, ``ROBUST_YAW_MOMENT_LIMIT_SCALE``,
-    ``ROBUST_REPLAN_DISTANCE_M`` and ``ROBUST_LAMBDA_STEP`` where ``base`` leaves the paper's
-    values, and ``handover_hold_steering``."""
+    ``ROBUST_REPLAN_DISTANCE_M``, ``ROBUST_LAMBDA_STEP`` and ``ROBUST_HEADING_LIMIT_RAD``
+    where ``base`` leaves the paper's values, and ``handover_hold_steering``."""
     from .controller import ControllerSettings
     from .follower import FollowerParams
     from .planner import PlannerParams
@@ -93,6 +99,8 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
             planner = replace(planner, replan_distance_m=ROBUST_REPLAN_DISTANCE_M)
         if follower.step_s == FollowerParams().step_s:
             follower = replace(follower, step_s=ROBUST_LAMBDA_STEP)
+        if planner.heading_limit_rad is None:
+            planner = replace(planner, heading_limit_rad=ROBUST_HEADING_LIMIT_RAD)
         settings = replace(settings, planner=planner, follower=follower,
                            handover_hold_steering=True)
     return settings

@@ -242,3 +242,26 @@ def test_the_road_margin_keeps_the_plan_further_from_the_far_edge():
     span = (wider.s_nodes >= MOOSE.from_s_m) & (wider.s_nodes <= MOOSE.to_s_m)
     assert np.all(wider.e[span] >= MOOSE.edge_m)
     assert wider.mu == pytest.approx(P.mu_hat, abs=1e-4)
+
+
+def test_the_heading_limit_bounds_sigma_and_widens_to_a_steeper_start():
+    """``PlannerParams.heading_limit_rad`` (robust's 0.3 rad): at 12 m/s with the moose 10 m
+    ahead the paper's plan brakes first and swerves at sigma near 0.9 rad; bounded, it swerves
+    within 0.3 rad and still clears the moose at mu_hat. A start already steeper than the limit
+    keeps the problem feasible: the bound is the start's |sigma| then."""
+    moose = ObstacleKnowledge(12.0, 14.0, 1.3, 0.0, 0.0)
+    state = np.array([0.0, 0.0, 144.0])
+    limited_planner = MotionPlanner(PlannerParams(heading_limit_rad=0.3))
+    paper = solve(MotionPlanner(P), 2.0, state, obstacle=moose)
+    limited = solve(limited_planner, 2.0, state, obstacle=moose)
+    assert plan_is_usable(paper) and plan_is_usable(limited)
+    assert np.max(np.abs(paper.sigma)) > 0.8
+    assert np.max(np.abs(limited.sigma)) <= 0.3 + 1e-6
+    span = (limited.s_nodes >= moose.from_s_m) & (limited.s_nodes <= moose.to_s_m)
+    assert np.all(limited.e[span] >= moose.edge_m - 1e-6)
+    assert limited.mu == pytest.approx(P.mu_hat, abs=1e-4)
+    assert limited.objective > paper.objective  # it brakes less to swerve sooner
+    steep = solve(limited_planner, 2.0, np.array([0.3, 0.45, 144.0]), obstacle=moose)
+    assert plan_is_usable(steep) and steep.sigma[0] == pytest.approx(0.45)
+    assert np.max(np.abs(steep.sigma)) <= 0.45 + 1e-6
+    assert steep.mu == pytest.approx(P.mu_hat, abs=1e-4)

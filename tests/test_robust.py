@@ -17,12 +17,14 @@ from plant.scenario import BUILTIN_SCENARIOS, scenario_from_dict
 pytestmark = pytest.mark.slow
 
 
-def _plans_every_2_m(settings):
-    """``settings`` with the paper's plan every 2 m and its step S (24): ``robust`` as it was
-    before changes 6 and 7 (docs/controller.md, the controller variants)."""
+def _before_changes_6_to_8(settings):
+    """``settings`` with the paper's plan every 2 m, its step S (24) and its heading bound
+    (12g) alone: ``robust`` as it was before changes 6, 7 and 8 (docs/controller.md, the
+    controller variants)."""
     return replace(settings,
                    planner=replace(settings.planner,
-                                   replan_distance_m=PlannerParams().replan_distance_m),
+                                   replan_distance_m=PlannerParams().replan_distance_m,
+                                   heading_limit_rad=None),
                    follower=replace(settings.follower, step_s=FollowerParams().step_s))
 
 
@@ -117,7 +119,7 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
     robust_settings = controller_settings("robust")
-    two_m = _plans_every_2_m(robust_settings)
+    two_m = _before_changes_6_to_8(robust_settings)
     earlier = replace(two_m, planner=replace(two_m.planner, road_margin_m=None),
                       follower=replace(two_m.follower, yaw_moment_limit_scale=1.0),
                       fallback=replace(two_m.fallback, recovery_braking_share=None))
@@ -134,12 +136,12 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     # examples/sweeps/goals.toml): past the moose, below 3 m/s, the follower's steering (36)
     # winds the wheels up and the car crawls off the road in its last metre; robust holds the
     # wheel from the hand-over to straight-line braking on and stops on the road. Measured with
-    # plans every 2 m and the paper's step S, as when the hold was chosen: with robust's plans
-    # every 1 m this car stops on the road either way
+    # plans every 2 m, the paper's step S and heading bound, as when the hold was chosen: with
+    # robust's plans every 1 m this car stops on the road either way
     cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
-    robust_settings = _plans_every_2_m(controller_settings("robust"))
+    robust_settings = _before_changes_6_to_8(controller_settings("robust"))
     steering = replace(robust_settings, handover_hold_steering=False)
     robust = run_closed_loop(cell, robust_settings)
     before = run_closed_loop(cell, steering)
@@ -167,7 +169,7 @@ def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_h
                                "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
                                "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
     robust_settings = controller_settings("robust")
-    earlier = _plans_every_2_m(robust_settings)
+    earlier = _before_changes_6_to_8(robust_settings)
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["collision"]
@@ -176,3 +178,26 @@ def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_h
     assert starts[0] == pytest.approx(0.0, abs=1e-9)  # from detection
     assert np.allclose(np.diff(starts), 1.0)  # then every metre
     assert np.allclose(np.diff([p.start_s_m for p in before.controller.plans]), 2.0)
+
+
+def test_robust_bounds_its_plans_heading_where_a_late_swerve_left_the_road():
+    # 60 km/h, the moose 14 m ahead at edge 1.0 m on a right curve, half width 2.5 m (a goals
+    # cell, examples/sweeps/goals.toml): the paper's bound (12g) lets the plans brake first and
+    # swerve late at up to 0.5 rad, and the car overshoots past the far edge; within 0.3 rad
+    # the plans swerve sooner and the car stays on the road (docs/controller.md)
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 60.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0,
+                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
+                               "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
+    robust_settings = controller_settings("robust")
+    limit = robust_settings.planner.heading_limit_rad
+    unbounded_settings = replace(robust_settings,
+                                 planner=replace(robust_settings.planner,
+                                                 heading_limit_rad=None))
+    robust = run_closed_loop(cell, robust_settings, keep_trace=False)
+    unbounded = run_closed_loop(cell, unbounded_settings, keep_trace=False)
+    assert unbounded.summary["off_road"] and not unbounded.summary["collision"]
+    assert max(np.max(np.abs(plan.sigma)) for plan in unbounded.controller.plans) > limit + 0.1
+    assert not robust.summary["off_road"] and not robust.summary["collision"]
+    for plan in robust.controller.plans:
+        assert np.max(np.abs(plan.sigma)) <= max(limit, abs(plan.sigma[0])) + 1e-6

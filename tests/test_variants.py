@@ -9,8 +9,9 @@ import pytest
 from ecu.controller import ControllerSettings
 from ecu.follower import FollowerParams
 from ecu.planner import PlannerParams
-from ecu.variants import (ROBUST_LAMBDA_STEP, ROBUST_REPLAN_DISTANCE_M, ROBUST_ROAD_MARGIN_M,
-                          ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError, controller_settings)
+from ecu.variants import (ROBUST_HEADING_LIMIT_RAD, ROBUST_LAMBDA_STEP, ROBUST_REPLAN_DISTANCE_M,
+                          ROBUST_ROAD_MARGIN_M, ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError,
+                          controller_settings)
 
 
 def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
@@ -28,9 +29,12 @@ def test_robust_gets_its_margin_yaw_limit_replanning_and_steering_hold_with_any_
     assert robust.follower.mz_limit_nm == pytest.approx(1.5 * FollowerParams().mz_limit_nm)
     assert robust.planner.replan_distance_m == ROBUST_REPLAN_DISTANCE_M == 1.0
     assert robust.follower.step_s == ROBUST_LAMBDA_STEP == 0.005
+    assert robust.planner.heading_limit_rad == ROBUST_HEADING_LIMIT_RAD == 0.3
     assert PlannerParams().replan_distance_m == 2.0 and FollowerParams().step_s == 0.05
+    assert PlannerParams().heading_limit_rad is None
     # the rest is the paper's
-    paper_planner = replace(robust.planner, road_margin_m=None, replan_distance_m=2.0)
+    paper_planner = replace(robust.planner, road_margin_m=None, replan_distance_m=2.0,
+                            heading_limit_rad=None)
     paper_follower = replace(robust.follower, yaw_moment_limit_scale=1.0, step_s=0.05)
     assert paper_planner == PlannerParams() and paper_follower == FollowerParams()
     assert robust.handover_hold_steering and not ControllerSettings().handover_hold_steering
@@ -39,16 +43,19 @@ def test_robust_gets_its_margin_yaw_limit_replanning_and_steering_hold_with_any_
     assert wet.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE
     assert wet.planner.replan_distance_m == ROBUST_REPLAN_DISTANCE_M
     assert wet.follower.step_s == ROBUST_LAMBDA_STEP
+    assert wet.planner.heading_limit_rad == ROBUST_HEADING_LIMIT_RAD
     assert wet.follower.mux[0] == pytest.approx(FollowerParams().mux[0] * 0.8 / 1.07)
 
 
 def test_robust_leaves_values_a_base_has_set():
     base = replace(ControllerSettings(),
-                   planner=PlannerParams(road_margin_m=0.6, replan_distance_m=3.0),
+                   planner=PlannerParams(road_margin_m=0.6, replan_distance_m=3.0,
+                                         heading_limit_rad=0.5),
                    follower=FollowerParams(yaw_moment_limit_scale=2.0, step_s=0.02))
     robust = controller_settings("robust", None, base)
     assert robust.planner.road_margin_m == 0.6 and robust.follower.yaw_moment_limit_scale == 2.0
     assert robust.planner.replan_distance_m == 3.0 and robust.follower.step_s == 0.02
+    assert robust.planner.heading_limit_rad == 0.5
 
 
 @pytest.mark.parametrize("kind,mu_hat,match", [("fast", None, "controller 'fast'"),
