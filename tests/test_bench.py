@@ -70,3 +70,30 @@ def test_bench_quick_writes_the_contract(tmp_path):
     assert data["loop"]["realtime_factor_in_process"] == in_process["realtime_factor"]
     assert "in-process loop, paper scenarios" in proc.stdout
     assert "share of the wall time in solves" in proc.stdout
+
+
+def test_the_planner_replay_warm_starts_and_compares_as_the_controller_uses_plans():
+    # a plan "feasible to 1e-6" at Infeasible_Problem_Detected (plain IPOPT on two of the
+    # right turn's plans, its objective far from the optimum) is not usable for the
+    # controller, so the replay neither compares it nor warm-starts from it
+    from types import SimpleNamespace
+
+    from bus_tools.app.bench import replay_planner
+    statuses = iter(["Solve_Succeeded", "Infeasible_Problem_Detected",
+                     "Search_Direction_Becomes_Too_Small", "Solve_Succeeded"])
+    seen = []
+
+    class Planner:
+        def solve(self, start_s, state, kappa, emin, emax, previous=None):
+            seen.append(previous)
+            status = next(statuses)
+            return SimpleNamespace(status=status, success=status == "Solve_Succeeded",
+                                   max_violation=1e-9, solve_s=0.001, iterations=10,
+                                   objective=start_s, attempts=1)
+    problems = [{"scenario": "x", "start_s": float(i), "state": None, "kappa": None,
+                 "emin": None, "emax": None} for i in range(4)]
+    rows = replay_planner(problems, Planner())
+    assert [r["usable"] for r in rows] == [True, False, True, True]
+    assert seen[0] is None
+    assert seen[1].objective == 0.0 and seen[2].objective == 0.0  # not from the rejected one
+    assert seen[3].objective == 2.0

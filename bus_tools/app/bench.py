@@ -79,13 +79,19 @@ def _shift(arrays: dict, old_start: float, new_start: float, ds: float, n: int) 
 
 
 def replay_planner(problems: list[dict], planner: MotionPlanner) -> list[dict]:
+    """Solve ``problems`` in order, each warm-started as the controller does: from the last
+    plan it would use (``controller.plan_is_usable``), within one scenario."""
+    from ecu.controller import plan_is_usable
     results, previous, scenario = [], None, None
     for prob in problems:
         if prob["scenario"] != scenario:
             previous, scenario = None, prob["scenario"]
         plan = planner.solve(prob["start_s"], prob["state"], prob["kappa"], prob["emin"],
                              prob["emax"], previous=previous)
-        usable = plan.success or plan.max_violation <= 1e-6
+        # not "feasible to 1e-6" alone: plain IPOPT ends two of the right turn's plans at
+        # Infeasible_Problem_Detected on a feasible iterate whose objective is 2.6e3 and
+        # 6.3e3 times the optimum (mu far above mu_hat), which the controller never uses
+        usable = plan_is_usable(plan)
         previous = plan if usable else previous
         results.append({"solve_ms": plan.solve_s * 1e3, "iterations": plan.iterations,
                         "objective": plan.objective, "usable": usable,
