@@ -10,8 +10,10 @@
   higher saturation of the follower's yaw moment (34a) (``ROBUST_YAW_MOMENT_LIMIT_SCALE``),
   the steering wheel held from the hand-over to straight-line braking on
   (``ControllerSettings.handover_hold_steering``), a plan every 1 m instead of every 2 m
-  (``ROBUST_REPLAN_DISTANCE_M``) and a smaller step S of the yaw-moment multiplier (24)
-  (``ROBUST_LAMBDA_STEP``) (docs/controller.md, the controller variants).
+  (``ROBUST_REPLAN_DISTANCE_M``), a smaller step S of the yaw-moment multiplier (24)
+  (``ROBUST_LAMBDA_STEP``), the plans' heading to the road bounded
+  (``ROBUST_HEADING_LIMIT_RAD``) and a larger friction-ellipse ratio k in the planner and the
+  follower (``ROBUST_ELLIPSE_RATIO``) (docs/controller.md, the controller variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -63,6 +65,16 @@ edge. Chosen on the goals grid among 0.2 and 0.3 (docs/controller.md, the contro
 variants)."""
 
 
+ROBUST_ELLIPSE_RATIO = 1.6
+"""``robust``'s ratio k of the friction ellipse (4), (12d)-(12f) in the planner
+(``PlannerParams.k``) and (20) in the follower (``FollowerParams.k_ellipse``); Table 3: 1.25.
+The plans' lateral acceleration is then at most mu_hat g / k = 6.6 m/s^2 instead of 8.4, where
+the tyres give about 9: the car needs its yaw rate before its lateral acceleration follows a
+reversal, and with that reserve it catches up with the plan instead of overshooting it.
+Chosen on the goals grid among 1.4, 1.6 and 1.8 (docs/controller.md, the controller
+variants)."""
+
+
 class VariantError(ValueError):
     """An unknown controller kind or a friction estimate out of range."""
 
@@ -72,8 +84,9 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the
     friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged); ``robust``
     also gets ``ROBUST_ROAD_MARGIN_M``, ``ROBUST_YAW_MOMENT_LIMIT_SCALE``,
-    ``ROBUST_REPLAN_DISTANCE_M``, ``ROBUST_LAMBDA_STEP`` and ``ROBUST_HEADING_LIMIT_RAD``
-    where ``base`` leaves the paper's values, and ``handover_hold_steering``."""
+    ``ROBUST_REPLAN_DISTANCE_M``, ``ROBUST_LAMBDA_STEP``, ``ROBUST_HEADING_LIMIT_RAD`` and
+    ``ROBUST_ELLIPSE_RATIO`` where ``base`` leaves the paper's values, and
+    ``handover_hold_steering``."""
     from .controller import ControllerSettings
     from .follower import FollowerParams
     from .planner import PlannerParams
@@ -101,6 +114,10 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
             follower = replace(follower, step_s=ROBUST_LAMBDA_STEP)
         if planner.heading_limit_rad is None:
             planner = replace(planner, heading_limit_rad=ROBUST_HEADING_LIMIT_RAD)
+        if planner.k == PlannerParams().k:
+            planner = replace(planner, k=ROBUST_ELLIPSE_RATIO)
+        if follower.k_ellipse == FollowerParams().k_ellipse:
+            follower = replace(follower, k_ellipse=ROBUST_ELLIPSE_RATIO)
         settings = replace(settings, planner=planner, follower=follower,
                            handover_hold_steering=True)
     return settings

@@ -85,13 +85,13 @@ def test_no_trajectory_beats_the_friction_of_a_point_mass():
 
 @pytest.mark.slow
 def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
-    # a goals cell (90 km/h, the moose 18 m ahead at edge 1.0 m, left curve, half width 2.5):
-    # robust hits the moose by 2 cm, where the car could have kept 0.2 m from everything
+    # a goals cell (70 km/h, the moose 14 m ahead at edge 1.4 m, left curve, half width 2.5):
+    # robust hits the moose by 2 cm, where the car could have kept 0.19 m from everything
     scenario_file = tmp_path / "cell.toml"
     scenario_file.write_text(
-        'name = "cell"\ninitial_speed_kmh = 90.0\nroad_half_width_m = 2.5\n'
+        'name = "cell"\ninitial_speed_kmh = 70.0\nroad_half_width_m = 2.5\n'
         '[[curvature]]\nfrom_s_m = 0.0\nkappa_per_m = 0.006\n'
-        '[obstacle]\nfrom_s_m = 18.0\nto_s_m = 20.0\nedge_m = 1.0\n')
+        '[obstacle]\nfrom_s_m = 14.0\nto_s_m = 16.0\nedge_m = 1.4\n')
     answer = tmp_path / "reach.json"
     done = subprocess.run([sys.executable, "-m", "bus_tools.app.cli", "reach",
                            str(scenario_file), "--intervals", "32", "--json", str(answer)],
@@ -100,7 +100,7 @@ def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
     report = json.loads(answer.read_text())
     assert report["guess"] == "robust" and report["guess_safe"] is False
     assert report["car_could"] and report["replay_safe"]
-    assert 0.1 < report["margin_m"] <= (2.5 - 1.0) / 2 + 1e-6
+    assert 0.1 < report["margin_m"] <= (2.5 - 1.4) / 2 + 1e-6
     assert "the car can keep" in done.stdout and "searched from robust's run (unsafe" \
         in done.stdout
 
@@ -121,13 +121,13 @@ def test_reach_over_a_sweep_searches_each_unsafe_run_and_keeps_them_when_killed(
     import signal
 
     import pyarrow.parquet as pq
-    # four goals cells for robust at 90 km/h with the moose 18 m ahead at edge 1.0 m: on the
+    # four goals cells for robust at 70 km/h with the moose 14 m ahead at edge 1.4 m: on the
     # left curve it hits the moose by 1-2 cm (unsafe), on the straight road it passes (safe:
     # nothing to search)
     spec = tmp_path / "four.toml"
     spec.write_text('name = "four"\nbase = "straight"\n[axes]\n'
-                    'initial_speed_kmh = [90.0]\n"obstacle.from_s_m" = [18.0]\n'
-                    '"obstacle.edge_m" = [1.0]\ncurvature_per_m = [0.0, 0.006]\n'
+                    'initial_speed_kmh = [70.0]\n"obstacle.from_s_m" = [14.0]\n'
+                    '"obstacle.edge_m" = [1.4]\ncurvature_per_m = [0.0, 0.006]\n'
                     'road_half_width_m = [2.5, 3.5]\n[run]\ncontroller = "robust"\n')
     out = tmp_path / "out"
     cli = [sys.executable, "-m", "bus_tools.app.cli"]

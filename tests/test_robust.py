@@ -17,15 +17,16 @@ from plant.scenario import BUILTIN_SCENARIOS, scenario_from_dict
 pytestmark = pytest.mark.slow
 
 
-def _before_changes_6_to_8(settings):
-    """``settings`` with the paper's plan every 2 m, its step S (24) and its heading bound
-    (12g) alone: ``robust`` as it was before changes 6, 7 and 8 (docs/controller.md, the
-    controller variants)."""
+def _before_changes_6_to_9(settings):
+    """``settings`` with the paper's plan every 2 m, its step S (24), its heading bound (12g)
+    alone and its ellipse ratio k: ``robust`` as it was before changes 6 to 9
+    (docs/controller.md, the controller variants)."""
     return replace(settings,
                    planner=replace(settings.planner,
                                    replan_distance_m=PlannerParams().replan_distance_m,
-                                   heading_limit_rad=None),
-                   follower=replace(settings.follower, step_s=FollowerParams().step_s))
+                                   heading_limit_rad=None, k=PlannerParams().k),
+                   follower=replace(settings.follower, step_s=FollowerParams().step_s,
+                                    k_ellipse=FollowerParams().k_ellipse))
 
 
 def test_where_braking_alone_stops_short_robust_only_brakes():
@@ -90,10 +91,13 @@ def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
     assert any(plan.mu > mu_limit for plan in paper.controller.plans)
     assert any(plan.mu > mu_limit for plan in without.controller.plans)
     assert paper.summary["max_past_edge_m"] > 2.0 and without.summary["max_past_edge_m"] > 2.0
-    # with it, robust refuses them, never flies one, and stays within 2 m of the road
+    # with it, robust refuses them and stays within 2 m of the road; it flies none but its
+    # first plan, from detection, which the refusal takes because the straight braking it
+    # replaces would hit the moose (the reference in use is blocked; with robust's k 1.6 that
+    # plan needs mu 1.11)
     refused = [ev for ev in robust.controller.safety_events if ev.kind == "friction_refused"]
     assert refused and robust.summary["safety"]["plans_refused"] >= len(refused)
-    assert all(plan.mu <= mu_limit for plan in robust.controller.plans)
+    assert [plan.plan_id for plan in robust.controller.plans if plan.mu > mu_limit] in ([], [1])
     assert robust.summary["max_past_edge_m"] <= 2.0
     assert "stopped" in robust.summary["end_reason"] or "end_s" in robust.summary["end_reason"]
 
@@ -119,10 +123,10 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
     robust_settings = controller_settings("robust")
-    two_m = _before_changes_6_to_8(robust_settings)
-    earlier = replace(two_m, planner=replace(two_m.planner, road_margin_m=None),
-                      follower=replace(two_m.follower, yaw_moment_limit_scale=1.0),
-                      fallback=replace(two_m.fallback, recovery_braking_share=None))
+    first_five = _before_changes_6_to_9(robust_settings)
+    earlier = replace(first_five, planner=replace(first_five.planner, road_margin_m=None),
+                      follower=replace(first_five.follower, yaw_moment_limit_scale=1.0),
+                      fallback=replace(first_five.fallback, recovery_braking_share=None))
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["max_past_edge_m"] > 2.2
@@ -136,12 +140,12 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     # examples/sweeps/goals.toml): past the moose, below 3 m/s, the follower's steering (36)
     # winds the wheels up and the car crawls off the road in its last metre; robust holds the
     # wheel from the hand-over to straight-line braking on and stops on the road. Measured with
-    # plans every 2 m, the paper's step S and heading bound, as when the hold was chosen: with
-    # robust's plans every 1 m this car stops on the road either way
+    # plans every 2 m, the paper's step S, heading bound and k, as when the hold was chosen:
+    # with robust's plans every 1 m this car stops on the road either way
     cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
-    robust_settings = _before_changes_6_to_8(controller_settings("robust"))
+    robust_settings = _before_changes_6_to_9(controller_settings("robust"))
     steering = replace(robust_settings, handover_hold_steering=False)
     robust = run_closed_loop(cell, robust_settings)
     before = run_closed_loop(cell, steering)
@@ -169,7 +173,7 @@ def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_h
                                "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
                                "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
     robust_settings = controller_settings("robust")
-    earlier = _before_changes_6_to_8(robust_settings)
+    earlier = _before_changes_6_to_9(robust_settings)
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["collision"]
@@ -201,3 +205,29 @@ def test_robust_bounds_its_plans_heading_where_a_late_swerve_left_the_road():
     assert not robust.summary["off_road"] and not robust.summary["collision"]
     for plan in robust.controller.plans:
         assert np.max(np.abs(plan.sigma)) <= max(limit, abs(plan.sigma[0])) + 1e-6
+
+
+def test_robust_plans_with_a_lateral_reserve_where_its_reversal_overshot_the_far_edge():
+    # 100 km/h, the moose 22 m ahead at edge 1.8 m on a right curve, half width 2.5 m (a goals
+    # cell, examples/sweeps/goals.toml): with the paper's k = 1.25 the plans ask the car for
+    # 8.2 m/s^2 back from its swerve, which it reaches only 0.3 s late, and it ends past the
+    # far edge; with k = 1.6 the plans keep a reserve of the tyres' lateral force, and the car
+    # passes on the road (docs/controller.md, the controller variants)
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0,
+                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
+                               "obstacle": {"from_s_m": 22.0, "to_s_m": 24.0, "edge_m": 1.8}})
+    robust_settings = controller_settings("robust")
+    k, gravity = robust_settings.planner.k, robust_settings.planner.gravity_mps2
+    paper_k = replace(robust_settings, planner=replace(robust_settings.planner, k=1.25),
+                      follower=replace(robust_settings.follower, k_ellipse=1.25))
+    robust = run_closed_loop(cell, robust_settings, keep_trace=False)
+    before = run_closed_loop(cell, paper_k, keep_trace=False)
+    assert before.summary["off_road"] and before.summary["max_past_edge_m"] > 0.1
+    assert not robust.summary["off_road"] and not robust.summary["collision"]
+    assert robust.summary["min_obstacle_clearance_m"] > 0.1
+    # every plan within its ellipse (12d)-(12f) with robust's k: |a_perp| <= mu g / k
+    for plan in robust.controller.plans:
+        assert np.max(np.abs(plan.a_perp)) <= plan.mu * gravity / k + 1e-6
+    assert max(np.max(np.abs(p.a_perp)) for p in before.controller.plans) > \
+        robust_settings.planner.mu_hat * gravity / k + 1.0

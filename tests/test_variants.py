@@ -9,9 +9,9 @@ import pytest
 from ecu.controller import ControllerSettings
 from ecu.follower import FollowerParams
 from ecu.planner import PlannerParams
-from ecu.variants import (ROBUST_HEADING_LIMIT_RAD, ROBUST_LAMBDA_STEP, ROBUST_REPLAN_DISTANCE_M,
-                          ROBUST_ROAD_MARGIN_M, ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError,
-                          controller_settings)
+from ecu.variants import (ROBUST_ELLIPSE_RATIO, ROBUST_HEADING_LIMIT_RAD, ROBUST_LAMBDA_STEP,
+                          ROBUST_REPLAN_DISTANCE_M, ROBUST_ROAD_MARGIN_M,
+                          ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError, controller_settings)
 
 
 def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
@@ -22,7 +22,7 @@ def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
         assert not settings.handover_hold_steering  # the paper's follower steers to the end
 
 
-def test_robust_gets_its_margin_yaw_limit_replanning_and_steering_hold_with_any_friction():
+def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_with_any_friction():
     robust = controller_settings("robust")
     assert robust.planner.road_margin_m == ROBUST_ROAD_MARGIN_M == 0.8
     assert robust.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE == 1.5
@@ -32,10 +32,14 @@ def test_robust_gets_its_margin_yaw_limit_replanning_and_steering_hold_with_any_
     assert robust.planner.heading_limit_rad == ROBUST_HEADING_LIMIT_RAD == 0.3
     assert PlannerParams().replan_distance_m == 2.0 and FollowerParams().step_s == 0.05
     assert PlannerParams().heading_limit_rad is None
+    # one ratio k in the planner's ellipse (12d)-(12f) and the follower's direction (20)
+    assert robust.planner.k == robust.follower.k_ellipse == ROBUST_ELLIPSE_RATIO == 1.6
+    assert PlannerParams().k == FollowerParams().k_ellipse == 1.25
     # the rest is the paper's
     paper_planner = replace(robust.planner, road_margin_m=None, replan_distance_m=2.0,
-                            heading_limit_rad=None)
-    paper_follower = replace(robust.follower, yaw_moment_limit_scale=1.0, step_s=0.05)
+                            heading_limit_rad=None, k=1.25)
+    paper_follower = replace(robust.follower, yaw_moment_limit_scale=1.0, step_s=0.05,
+                             k_ellipse=1.25)
     assert paper_planner == PlannerParams() and paper_follower == FollowerParams()
     assert robust.handover_hold_steering and not ControllerSettings().handover_hold_steering
     wet = controller_settings("robust", 0.8)
@@ -44,18 +48,21 @@ def test_robust_gets_its_margin_yaw_limit_replanning_and_steering_hold_with_any_
     assert wet.planner.replan_distance_m == ROBUST_REPLAN_DISTANCE_M
     assert wet.follower.step_s == ROBUST_LAMBDA_STEP
     assert wet.planner.heading_limit_rad == ROBUST_HEADING_LIMIT_RAD
+    assert wet.planner.k == wet.follower.k_ellipse == ROBUST_ELLIPSE_RATIO
     assert wet.follower.mux[0] == pytest.approx(FollowerParams().mux[0] * 0.8 / 1.07)
 
 
 def test_robust_leaves_values_a_base_has_set():
     base = replace(ControllerSettings(),
                    planner=PlannerParams(road_margin_m=0.6, replan_distance_m=3.0,
-                                         heading_limit_rad=0.5),
-                   follower=FollowerParams(yaw_moment_limit_scale=2.0, step_s=0.02))
+                                         heading_limit_rad=0.5, k=1.4),
+                   follower=FollowerParams(yaw_moment_limit_scale=2.0, step_s=0.02,
+                                           k_ellipse=1.3))
     robust = controller_settings("robust", None, base)
     assert robust.planner.road_margin_m == 0.6 and robust.follower.yaw_moment_limit_scale == 2.0
     assert robust.planner.replan_distance_m == 3.0 and robust.follower.step_s == 0.02
     assert robust.planner.heading_limit_rad == 0.5
+    assert robust.planner.k == 1.4 and robust.follower.k_ellipse == 1.3
 
 
 @pytest.mark.parametrize("kind,mu_hat,match", [("fast", None, "controller 'fast'"),
