@@ -27,7 +27,8 @@ import numpy as np
 
 from .constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
 from .execution import ExecutionSettings, Solve, SolveExecution
-from .follower import FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step
+from .follower import (FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step,
+                       path_feedback)
 from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan,
                       predict_start_state)
 from .safety import (FallbackParams, PlanMonitorParams, fallback_reference, plan_departure,
@@ -81,7 +82,7 @@ class ControllerSettings:
     detection from the measured state instead of after 2 m of straight braking. Its planner
     and follower parameters differ too (``ecu.variants.controller_settings``: a wider margin
     from the road's far edge, a higher yaw-moment saturation, the steering held from the
-    hand-over on)."""
+    hand-over on, the feedback of the car's distance from its plan's path)."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the
@@ -124,6 +125,15 @@ class ControllerSettings:
     8.8 m."""
     fallback: FallbackParams = FallbackParams()
     """With ``safety_net``: the road-holding braking reference without a plan."""
+    path_feedback_radps: float | None = None
+    """Beyond the paper (``robust``): the natural frequency w of a critically damped feedback
+    of the car's lateral offset and velocity angle to those of the solved plan in use, at the
+    car's s, added to the plan's a_perp before the follower (``follower.path_feedback``:
+    a_perp + w^2 (e_plan - e) + 2 w v (sigma_plan - sigma), within the plans' own bound
+    (12f), mu_hat g / k). Between two plans the car drifts from the path where it lags the
+    plan's reversal of the lateral acceleration (traced: 0.1 m below the plan at the moose).
+    Not for braking plans or the fallback; ``last_reference`` holds the a_perp with the
+    feedback. None or 0: the paper's follower, which tracks the plan's accelerations alone."""
 
 
 @dataclass
@@ -472,6 +482,11 @@ class Controller:
                 if self.active is not None:
                     self.active = plan
             av, a_perp, sigma_ref = plan.reference_at(s)
+            omega = self.settings.path_feedback_radps
+            if omega and plan.plan_id > 0:  # a solved plan: it has a path
+                e_plan, sigma_plan, _ = plan.state_at(s)
+                a_perp = path_feedback(a_perp, e_plan - e, sigma_plan - self._now[3], speed,
+                                       omega, p.mu_hat * p.gravity_mps2 / p.k)
         self.last_reference = (av, a_perp, sigma_ref)
         out = follower_step(self.settings.follower, self.follower_state, meas, av, a_perp,
                             sigma_ref, dt_s)

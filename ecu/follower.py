@@ -459,6 +459,21 @@ def prepare(params: FollowerParams = FollowerParams()) -> None:
         _compiled_follower(params, wait=True)
 
 
+def path_feedback(a_perp_mps2: float, e_error_m: float, sigma_error_rad: float,
+                  speed_mps: float, natural_frequency_radps: float, limit_mps2: float) -> float:
+    """The plan's lateral acceleration with a critically damped feedback of the car's distance
+    from the plan's path, beyond the paper (``ControllerSettings.path_feedback_radps``,
+    docs/controller.md, the controller variants): a_perp + w^2 (e_plan - e) + 2 w v (sigma_plan
+    - sigma), both errors taken at the car's s, within +-``limit_mps2`` (the plan's own bound
+    (12f), mu_hat g / k: the follower's direction (20) never turns further from braking than a
+    plan may). The paper's follower (20)-(38) tracks the plan's accelerations alone and leaves
+    the path to the next plan; between two plans the car drifts from it where it lags a
+    reversal. On the plan (both errors 0) it is a_perp as it is."""
+    omega = natural_frequency_radps
+    a_perp = a_perp_mps2 + omega * omega * e_error_m + 2.0 * omega * speed_mps * sigma_error_rad
+    return -limit_mps2 if a_perp < -limit_mps2 else (limit_mps2 if a_perp > limit_mps2 else a_perp)
+
+
 def follower_step(params: FollowerParams, state: FollowerState, meas: Measurement,
                   av: float, a_perp: float, sigma: float, dt_s: float) -> FollowerOutput:
     """One sample of the follower, (20)-(38); updates ``state`` in place and returns the

@@ -12,8 +12,9 @@
   (``ControllerSettings.handover_hold_steering``), a plan every 1 m instead of every 2 m
   (``ROBUST_REPLAN_DISTANCE_M``), a smaller step S of the yaw-moment multiplier (24)
   (``ROBUST_LAMBDA_STEP``), the plans' heading to the road bounded
-  (``ROBUST_HEADING_LIMIT_RAD``) and a larger friction-ellipse ratio k in the planner and the
-  follower (``ROBUST_ELLIPSE_RATIO``) (docs/controller.md, the controller variants).
+  (``ROBUST_HEADING_LIMIT_RAD``), a larger friction-ellipse ratio k in the planner and the
+  follower (``ROBUST_ELLIPSE_RATIO``) and a feedback of the car's distance from its plan's
+  path (``ROBUST_PATH_FEEDBACK_RADPS``) (docs/controller.md, the controller variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -75,6 +76,15 @@ Chosen on the goals grid among 1.4, 1.6 and 1.8 (docs/controller.md, the control
 variants)."""
 
 
+ROBUST_PATH_FEEDBACK_RADPS = 6.0
+"""``robust``'s feedback of the car's distance from its plan's path
+(``ControllerSettings.path_feedback_radps``; the paper's follower has none): a critically damped
+correction of the plan's a_perp with natural frequency 6 rad/s. Between two plans the car
+drifts from the path where it lags a reversal, and near the moose a new plan cannot take the
+drift back. Chosen on the goals grid among 3, 4, 6, 8 and 10 rad/s (docs/controller.md, the
+controller variants)."""
+
+
 class VariantError(ValueError):
     """An unknown controller kind or a friction estimate out of range."""
 
@@ -84,9 +94,9 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the
     friction estimate ``mu_hat`` (None: the paper's 1.07, ``base`` unchanged); ``robust``
     also gets ``ROBUST_ROAD_MARGIN_M``, ``ROBUST_YAW_MOMENT_LIMIT_SCALE``,
-    ``ROBUST_REPLAN_DISTANCE_M``, ``ROBUST_LAMBDA_STEP``, ``ROBUST_HEADING_LIMIT_RAD`` and
-    ``ROBUST_ELLIPSE_RATIO`` where ``base`` leaves the paper's values, and
-    ``handover_hold_steering``."""
+    ``ROBUST_REPLAN_DISTANCE_M``, ``ROBUST_LAMBDA_STEP``, ``ROBUST_HEADING_LIMIT_RAD``,
+    ``ROBUST_ELLIPSE_RATIO`` and ``ROBUST_PATH_FEEDBACK_RADPS`` where ``base`` leaves the
+    paper's values, and ``handover_hold_steering``."""
     from .controller import ControllerSettings
     from .follower import FollowerParams
     from .planner import PlannerParams
@@ -118,6 +128,9 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
             planner = replace(planner, k=ROBUST_ELLIPSE_RATIO)
         if follower.k_ellipse == FollowerParams().k_ellipse:
             follower = replace(follower, k_ellipse=ROBUST_ELLIPSE_RATIO)
+        feedback = settings.path_feedback_radps
         settings = replace(settings, planner=planner, follower=follower,
-                           handover_hold_steering=True)
+                           handover_hold_steering=True,
+                           path_feedback_radps=(ROBUST_PATH_FEEDBACK_RADPS if feedback is None
+                                                else feedback))
     return settings

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from ecu.follower import (FollowerParams, FollowerState, Measurement, brake_force,
-                          follower_step, friction_limit_tyre, inverse_tyre, select_steer_rate)
+                          follower_step, friction_limit_tyre, inverse_tyre, path_feedback,
+                          select_steer_rate)
 
 P = FollowerParams()
 
@@ -110,3 +111,18 @@ def test_the_yaw_moment_limit_scales_the_papers_saturation(scale):
                              FollowerState(), straight_measurement(r=3.0), av=-10.0,
                              a_perp=0.0, sigma=0.0, dt_s=1e-3)
     assert compiled.mz_des == out.mz_des
+
+
+def test_the_path_feedback_corrects_toward_the_plan_within_the_plans_bound():
+    # ControllerSettings.path_feedback_radps (robust): a_perp + w^2 de + 2 w v dsigma
+    limit = 1.07 * 9.81 / 1.6
+    assert path_feedback(-3.25, 0.0, 0.0, 20.0, 6.0, limit) == -3.25  # on the plan: as it is
+    # the car 5 cm right of the plan's path: more lateral acceleration to the left
+    assert path_feedback(-3.0, 0.05, 0.0, 20.0, 6.0, limit) == pytest.approx(-3.0 + 36 * 0.05)
+    # heading 0.01 rad right of the plan's: 2 w v dsigma, the lateral velocity's error
+    assert path_feedback(1.0, 0.0, 0.01, 20.0, 6.0, limit) == pytest.approx(1.0 + 2.4)
+    assert path_feedback(1.0, 0.0, 0.01, 10.0, 6.0, limit) == pytest.approx(1.0 + 1.2)
+    assert path_feedback(1.0, -0.05, 0.0, 20.0, 6.0, limit) < 1.0  # left of it: less
+    # never further from braking than a plan may ask, (12f) at mu_hat
+    assert path_feedback(5.0, 1.0, 0.1, 30.0, 6.0, limit) == limit
+    assert path_feedback(-5.0, -1.0, -0.1, 30.0, 6.0, limit) == -limit

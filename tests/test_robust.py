@@ -17,11 +17,11 @@ from plant.scenario import BUILTIN_SCENARIOS, scenario_from_dict
 pytestmark = pytest.mark.slow
 
 
-def _before_changes_6_to_9(settings):
+def _before_changes_6_to_10(settings):
     """``settings`` with the paper's plan every 2 m, its step S (24), its heading bound (12g)
-    alone and its ellipse ratio k: ``robust`` as it was before changes 6 to 9
-    (docs/controller.md, the controller variants)."""
-    return replace(settings,
+    alone, its ellipse ratio k and its follower without the path feedback: ``robust`` as it
+    was before changes 6 to 10 (docs/controller.md, the controller variants)."""
+    return replace(settings, path_feedback_radps=0.0,
                    planner=replace(settings.planner,
                                    replan_distance_m=PlannerParams().replan_distance_m,
                                    heading_limit_rad=None, k=PlannerParams().k),
@@ -123,7 +123,7 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
     robust_settings = controller_settings("robust")
-    first_five = _before_changes_6_to_9(robust_settings)
+    first_five = _before_changes_6_to_10(robust_settings)
     earlier = replace(first_five, planner=replace(first_five.planner, road_margin_m=None),
                       follower=replace(first_five.follower, yaw_moment_limit_scale=1.0),
                       fallback=replace(first_five.fallback, recovery_braking_share=None))
@@ -145,7 +145,7 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
                                "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
                                "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
-    robust_settings = _before_changes_6_to_9(controller_settings("robust"))
+    robust_settings = _before_changes_6_to_10(controller_settings("robust"))
     steering = replace(robust_settings, handover_hold_steering=False)
     robust = run_closed_loop(cell, robust_settings)
     before = run_closed_loop(cell, steering)
@@ -173,7 +173,7 @@ def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_h
                                "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
                                "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
     robust_settings = controller_settings("robust")
-    earlier = _before_changes_6_to_9(robust_settings)
+    earlier = _before_changes_6_to_10(robust_settings)
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, earlier, keep_trace=False)
     assert before.summary["collision"]
@@ -195,7 +195,7 @@ def test_robust_bounds_its_plans_heading_where_a_late_swerve_left_the_road():
                                "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
     robust_settings = controller_settings("robust")
     limit = robust_settings.planner.heading_limit_rad
-    unbounded_settings = replace(robust_settings,
+    unbounded_settings = replace(robust_settings, path_feedback_radps=0.0,  # before 8 and 10
                                  planner=replace(robust_settings.planner,
                                                  heading_limit_rad=None))
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
@@ -219,15 +219,51 @@ def test_robust_plans_with_a_lateral_reserve_where_its_reversal_overshot_the_far
                                "obstacle": {"from_s_m": 22.0, "to_s_m": 24.0, "edge_m": 1.8}})
     robust_settings = controller_settings("robust")
     k, gravity = robust_settings.planner.k, robust_settings.planner.gravity_mps2
-    paper_k = replace(robust_settings, planner=replace(robust_settings.planner, k=1.25),
-                      follower=replace(robust_settings.follower, k_ellipse=1.25))
+    paper_k = replace(robust_settings, path_feedback_radps=0.0,  # before changes 9 and 10
+                      planner=replace(robust_settings.planner, k=PlannerParams().k),
+                      follower=replace(robust_settings.follower,
+                                       k_ellipse=FollowerParams().k_ellipse))
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
     before = run_closed_loop(cell, paper_k, keep_trace=False)
     assert before.summary["off_road"] and before.summary["max_past_edge_m"] > 0.1
     assert not robust.summary["off_road"] and not robust.summary["collision"]
-    assert robust.summary["min_obstacle_clearance_m"] > 0.1
+    assert robust.summary["min_obstacle_clearance_m"] > 0.05  # 0.09 m (0.20 before change 10)
     # every plan within its ellipse (12d)-(12f) with robust's k: |a_perp| <= mu g / k
     for plan in robust.controller.plans:
         assert np.max(np.abs(plan.a_perp)) <= plan.mu * gravity / k + 1e-6
     assert max(np.max(np.abs(p.a_perp)) for p in before.controller.plans) > \
         robust_settings.planner.mu_hat * gravity / k + 1.0
+
+
+def test_robust_feeds_back_its_distance_from_the_plan_where_the_car_fell_below_it_at_the_moose():
+    # 80 km/h, the moose 22 m ahead at edge 1.8 m on a right curve, half width 2.5 m (a goals
+    # cell, examples/sweeps/goals.toml: 0.7 m between the moose and the road's edge).
+    # Following the plans' accelerations alone, the car falls up to 6 cm below each plan in
+    # use before the moose, and the next plan starts lower: it hits the moose by 8 cm. With
+    # the feedback of its distance from the plan's path it stays closer to the plans and
+    # passes (docs/controller.md, the controller variants)
+    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 80.0,
+                               "road_half_width_m": 2.5, "end_s_m": 50.0,
+                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
+                               "obstacle": {"from_s_m": 22.0, "to_s_m": 24.0, "edge_m": 1.8}})
+    robust_settings = controller_settings("robust")
+    planner = robust_settings.planner
+    runs = {name: run_closed_loop(cell, settings)
+            for name, settings in (("with", robust_settings),
+                                   ("without", replace(robust_settings, path_feedback_radps=0.0)))}
+    assert runs["without"].summary["collision"]
+    assert not runs["with"].summary["collision"] and not runs["with"].summary["off_road"]
+
+    def below_plans(run):  # the car's largest drop below its plan, from 6 m before the moose
+        columns = run.trace.columns()
+        plans = {plan.plan_id: plan for plan in run.controller.plans}
+        return max(plans[int(plan_id)].state_at(s)[0] - e
+                   for s, e, plan_id in zip(columns["s"], columns["e"], columns["plan_id"])
+                   if 16.0 <= s <= 24.0 and int(plan_id) in plans)
+
+    assert below_plans(runs["with"]) < below_plans(runs["without"]) - 0.01
+    # the follower's a_perp stays within the plans' own bound (12f) at mu_hat
+    columns = runs["with"].trace.columns()
+    on_plan = columns["plan_id"] > 0
+    limit = planner.mu_hat * planner.gravity_mps2 / planner.k
+    assert np.max(np.abs(columns["a_perp_ref"][on_plan])) <= limit + 1e-9

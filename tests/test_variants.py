@@ -10,8 +10,9 @@ from ecu.controller import ControllerSettings
 from ecu.follower import FollowerParams
 from ecu.planner import PlannerParams
 from ecu.variants import (ROBUST_ELLIPSE_RATIO, ROBUST_HEADING_LIMIT_RAD, ROBUST_LAMBDA_STEP,
-                          ROBUST_REPLAN_DISTANCE_M, ROBUST_ROAD_MARGIN_M,
-                          ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError, controller_settings)
+                          ROBUST_PATH_FEEDBACK_RADPS, ROBUST_REPLAN_DISTANCE_M,
+                          ROBUST_ROAD_MARGIN_M, ROBUST_YAW_MOMENT_LIMIT_SCALE, VariantError,
+                          controller_settings)
 
 
 def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
@@ -20,6 +21,7 @@ def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
         assert settings.kind == kind
         assert settings.planner == PlannerParams() and settings.follower == FollowerParams()
         assert not settings.handover_hold_steering  # the paper's follower steers to the end
+        assert settings.path_feedback_radps is None  # it follows the plan's accelerations
 
 
 def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_with_any_friction():
@@ -42,6 +44,8 @@ def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_w
                              k_ellipse=1.25)
     assert paper_planner == PlannerParams() and paper_follower == FollowerParams()
     assert robust.handover_hold_steering and not ControllerSettings().handover_hold_steering
+    assert robust.path_feedback_radps == ROBUST_PATH_FEEDBACK_RADPS == 6.0
+    assert ControllerSettings().path_feedback_radps is None
     wet = controller_settings("robust", 0.8)
     assert wet.planner.mu_hat == 0.8 and wet.planner.road_margin_m == ROBUST_ROAD_MARGIN_M
     assert wet.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE
@@ -49,11 +53,12 @@ def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_w
     assert wet.follower.step_s == ROBUST_LAMBDA_STEP
     assert wet.planner.heading_limit_rad == ROBUST_HEADING_LIMIT_RAD
     assert wet.planner.k == wet.follower.k_ellipse == ROBUST_ELLIPSE_RATIO
+    assert wet.path_feedback_radps == ROBUST_PATH_FEEDBACK_RADPS
     assert wet.follower.mux[0] == pytest.approx(FollowerParams().mux[0] * 0.8 / 1.07)
 
 
 def test_robust_leaves_values_a_base_has_set():
-    base = replace(ControllerSettings(),
+    base = replace(ControllerSettings(), path_feedback_radps=0.0,
                    planner=PlannerParams(road_margin_m=0.6, replan_distance_m=3.0,
                                          heading_limit_rad=0.5, k=1.4),
                    follower=FollowerParams(yaw_moment_limit_scale=2.0, step_s=0.02,
@@ -63,6 +68,7 @@ def test_robust_leaves_values_a_base_has_set():
     assert robust.planner.replan_distance_m == 3.0 and robust.follower.step_s == 0.02
     assert robust.planner.heading_limit_rad == 0.5
     assert robust.planner.k == 1.4 and robust.follower.k_ellipse == 1.3
+    assert robust.path_feedback_radps == 0.0  # switched off
 
 
 @pytest.mark.parametrize("kind,mu_hat,match", [("fast", None, "controller 'fast'"),
