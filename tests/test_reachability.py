@@ -272,3 +272,12 @@ def test_the_answer_says_which_of_the_three_it_is():
     assert _describe(none)[0] == ("reach cell: no safe trajectory found: the best one fails "
                                   "by 0.18 m")
     assert "searched from straight braking" in _describe(none)[1]
+
+
+def test_reach_words_every_goal_the_sweep_counts():
+    # `moose-hil reach --goal` takes the names of campaign.results.GOALS; its summary line
+    # words each one (bus_tools/app/commands/reach.py), so a new goal must get words too
+    from bus_tools.app.campaign.results import GOALS
+    from bus_tools.app.commands.reach import _GOAL_WORDS
+    assert set(_GOAL_WORDS) == set(GOALS)
+    assert all(words.startswith(("with ", "where ")) for words in _GOAL_WORDS.values())
