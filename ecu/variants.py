@@ -81,8 +81,8 @@ ROBUST_PATH_FEEDBACK_RADPS = 6.0
 (``ControllerSettings.path_feedback_radps``; the paper's follower has none): a critically damped
 correction of the plan's a_perp with natural frequency 6 rad/s. Between two plans the car
 drifts from the path where it lags a reversal, and near the moose a new plan cannot take the
-drift back. Chosen on the goals grid among 3, 4, 6, 8 and 10 rad/s (docs/controller.md, the
-controller variants)."""
+drift back. Chosen on the goals grid among 4, 6 and 8 rad/s (3 and 10 screened; without the
+bound it ran away: docs/controller.md, the controller variants)."""
 
 
 class VariantError(ValueError):
