@@ -29,6 +29,18 @@ def _before_changes_6_to_10(settings):
                                     k_ellipse=FollowerParams().k_ellipse))
 
 
+def _cell(speed_kmh, obstacle_from_s_m, edge_m, half_width_m, kappa_per_m=None, **extra):
+    """A cell of the sweeps' grids as the tests below run it: a standing moose 2 m long, the
+    run to s = 50 m, a constant curvature from s = 0 (None: the straight road)."""
+    cell = {"name": "cell", "initial_speed_kmh": speed_kmh, "road_half_width_m": half_width_m,
+            "end_s_m": 50.0, **extra,
+            "obstacle": {"from_s_m": obstacle_from_s_m, "to_s_m": obstacle_from_s_m + 2.0,
+                         "edge_m": edge_m}}
+    if kappa_per_m is not None:
+        cell["curvature"] = [{"from_s_m": 0.0, "kappa_per_m": kappa_per_m}]
+    return scenario_from_dict(cell)
+
+
 def test_where_braking_alone_stops_short_robust_only_brakes():
     scenario = replace(BUILTIN_SCENARIOS["straight"], initial_speed_kmh=50.0)
     result = run_closed_loop(scenario, controller_settings("robust"))
@@ -76,10 +88,7 @@ def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
     # 100 km/h, the moose 16 m ahead on a right curve (a cell of examples/sweeps/grid144.toml):
     # plain IPOPT solves plans that need far more friction than mu_hat, and a car that follows
     # them turns across the road
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
-                               "road_half_width_m": 3.0, "end_s_m": 50.0,
-                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.005}],
-                               "obstacle": {"from_s_m": 16.0, "to_s_m": 18.0, "edge_m": 1.6}})
+    cell = _cell(100.0, 16.0, 1.6, 3.0, kappa_per_m=-0.005)
     robust_settings = controller_settings("robust")
     assert robust_settings.friction_excess == 0.01  # on by default
     without_settings = replace(robust_settings, friction_excess=None)
@@ -119,9 +128,7 @@ def test_robust_stays_within_2_m_of_the_road_where_its_earlier_version_ran_away(
     # 100 km/h, the moose 18 m ahead leaving 1.1 m of a 2.5 m half width (a goals-grid cell,
     # examples/sweeps/goals.toml): no controller misses it, but the swerve's overshoot past
     # the far edge is robust's wider road margin (10a) and quicker reversal to hold
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
-                               "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
-                               "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
+    cell = _cell(100.0, 18.0, 1.4, 2.5, stop_speed_mps=1.0)
     robust_settings = controller_settings("robust")
     first_five = _before_changes_6_to_10(robust_settings)
     earlier = replace(first_five, planner=replace(first_five.planner, road_margin_m=None),
@@ -142,9 +149,7 @@ def test_robust_holds_the_steering_from_the_hand_over_where_steering_on_crawls_o
     # wheel from the hand-over to straight-line braking on and stops on the road. Measured with
     # plans every 2 m, the paper's step S, heading bound and k, as when the hold was chosen:
     # with robust's plans every 1 m this car stops on the road either way
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 70.0,
-                               "road_half_width_m": 2.5, "end_s_m": 50.0, "stop_speed_mps": 1.0,
-                               "obstacle": {"from_s_m": 18.0, "to_s_m": 20.0, "edge_m": 1.4}})
+    cell = _cell(70.0, 18.0, 1.4, 2.5, stop_speed_mps=1.0)
     robust_settings = _before_changes_6_to_10(controller_settings("robust"))
     steering = replace(robust_settings, handover_hold_steering=False)
     robust = run_closed_loop(cell, robust_settings)
@@ -168,10 +173,7 @@ def test_robust_replanning_every_metre_with_a_smaller_yaw_step_passes_where_it_h
     # cell, examples/sweeps/goals.toml): with plans every 2 m and the paper's step S, robust
     # hit the moose by 6 cm; every 1 m with S = 0.005 it passes (docs/controller.md, the
     # controller variants)
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 90.0,
-                               "road_half_width_m": 2.5, "end_s_m": 50.0,
-                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
-                               "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
+    cell = _cell(90.0, 14.0, 1.0, 2.5, kappa_per_m=-0.006)
     robust_settings = controller_settings("robust")
     earlier = _before_changes_6_to_10(robust_settings)
     robust = run_closed_loop(cell, robust_settings, keep_trace=False)
@@ -189,10 +191,7 @@ def test_robust_bounds_its_plans_heading_where_a_late_swerve_left_the_road():
     # cell, examples/sweeps/goals.toml): the paper's bound (12g) lets the plans brake first and
     # swerve late at up to 0.5 rad, and the car overshoots past the far edge; within 0.3 rad
     # the plans swerve sooner and the car stays on the road (docs/controller.md)
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 60.0,
-                               "road_half_width_m": 2.5, "end_s_m": 50.0,
-                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
-                               "obstacle": {"from_s_m": 14.0, "to_s_m": 16.0, "edge_m": 1.0}})
+    cell = _cell(60.0, 14.0, 1.0, 2.5, kappa_per_m=-0.006)
     robust_settings = controller_settings("robust")
     limit = robust_settings.planner.heading_limit_rad
     unbounded_settings = replace(robust_settings, path_feedback_radps=0.0,  # before 8 and 10
@@ -213,10 +212,7 @@ def test_robust_plans_with_a_lateral_reserve_where_its_reversal_overshot_the_far
     # 8.2 m/s^2 back from its swerve, which it reaches only 0.3 s late, and it ends past the
     # far edge; with k = 1.6 the plans keep a reserve of the tyres' lateral force, and the car
     # passes on the road (docs/controller.md, the controller variants)
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 100.0,
-                               "road_half_width_m": 2.5, "end_s_m": 50.0,
-                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
-                               "obstacle": {"from_s_m": 22.0, "to_s_m": 24.0, "edge_m": 1.8}})
+    cell = _cell(100.0, 22.0, 1.8, 2.5, kappa_per_m=-0.006)
     robust_settings = controller_settings("robust")
     k, gravity = robust_settings.planner.k, robust_settings.planner.gravity_mps2
     paper_k = replace(robust_settings, path_feedback_radps=0.0,  # before changes 9 and 10
@@ -242,10 +238,7 @@ def test_robust_feeds_back_its_distance_from_the_plan_where_the_car_fell_below_i
     # use before the moose, and the next plan starts lower: it hits the moose by 8 cm. With
     # the feedback of its distance from the plan's path it stays closer to the plans and
     # passes (docs/controller.md, the controller variants)
-    cell = scenario_from_dict({"name": "cell", "initial_speed_kmh": 80.0,
-                               "road_half_width_m": 2.5, "end_s_m": 50.0,
-                               "curvature": [{"from_s_m": 0.0, "kappa_per_m": -0.006}],
-                               "obstacle": {"from_s_m": 22.0, "to_s_m": 24.0, "edge_m": 1.8}})
+    cell = _cell(80.0, 22.0, 1.8, 2.5, kappa_per_m=-0.006)
     robust_settings = controller_settings("robust")
     planner = robust_settings.planner
     runs = {name: run_closed_loop(cell, settings)
