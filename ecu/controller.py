@@ -82,7 +82,8 @@ class ControllerSettings:
     detection from the measured state instead of after 2 m of straight braking. Its planner
     and follower parameters differ too (``ecu.variants.controller_settings``: a wider margin
     from the road's far edge, a higher yaw-moment saturation, the steering held from the
-    hand-over on, the feedback of the car's distance from its plan's path)."""
+    hand-over on, the feedback of the car's distance from its plan's path, the friction
+    refusal judged from where the car is)."""
     robust_brake_delay_s: float = 0.05
     """``robust``: the time braking takes to build up (the follower's filters, the tyres'
     slip), driven at the detection speed before the deceleration the follower commands at the
@@ -101,6 +102,19 @@ class ControllerSettings:
     paper. The paper's four runs need at most 1.000004 mu_hat: unchanged. Measured on the
     goals grid (docs/controller.md, the safety net): runs more than 2 m past an edge 34 -> 2
     for ``paper``."""
+    refusal_from_car: bool = False
+    """Beyond the paper (``robust``), with ``friction_excess``: when the reference in use itself
+    needs more friction than mu_hat allows (a first plan, or one taken because the one before
+    was blocked), and the car is not yet past the obstacle, whether the reference still clears
+    the road and the obstacle is judged on its path shifted by the car's present lateral
+    distance from it, with no tolerance (``safety.reference_blocked``, ``from_car``). The car
+    lags such a plan; once it would pass inside the obstacle's edge at that distance, the new
+    plan, which starts from where the car is, is taken instead of the car following the old
+    one into the moose (traced: 1 cm short of it on a left curve). A new plan is taken that
+    way only if it needs no more than mu = k max(muy), where its lateral acceleration alone
+    (12f) reaches the tyres' lateral peak: beyond that no car follows it, and taken, such
+    plans turned the car 2.5 m past the far edge. False: the path as planned, within
+    ``PlanMonitorParams.bound_tolerance_m``."""
     safety_net: bool = True
     """``paper`` and ``robust``, beyond the paper (``ecu/safety.py``): a solved plan is used
     only while the car is on it (``monitor``: e, sigma, speed, and the schedule (7), checked
@@ -350,8 +364,13 @@ class Controller:
         if reference is not None and self.road is not None:
             time_s, s, e = self._now[:3]
             _, emin, emax = drivable_bounds(self.road, self.obstacle, reference.s_nodes, time_s)
-            if reference_blocked(reference, emin, emax, s, e,
-                                 self.settings.monitor.bound_tolerance_m):
+            # refusal_from_car: a reference that itself needs more than mu_hat is one the
+            # car lags; whether it still clears is judged from where the car is, exactly
+            from_car = self.settings.refusal_from_car and reference.plan_id > 0 and \
+                reference.mu > mu_hat * (1.0 + excess) and self.obstacle is not None and \
+                s < self.obstacle.to_s_m and plan.mu <= self._tyre_lateral_peak_mu()
+            tolerance = 0.0 if from_car else self.settings.monitor.bound_tolerance_m
+            if reference_blocked(reference, emin, emax, s, e, tolerance, from_car):
                 log.info("plan %d needs mu %.3f > mu_hat %.3f, taken: the reference in use "
                          "(plan %d) is blocked", plan.plan_id, plan.mu, mu_hat,
                          reference.plan_id)
@@ -360,6 +379,12 @@ class Controller:
                            f"the plan needs mu {plan.mu:.3f} > mu_hat {mu_hat:.3f} "
                            f"(+{100 * excess:g} %)")
         return False
+
+    def _tyre_lateral_peak_mu(self) -> float:
+        """The plan friction mu (11) at which a plan's lateral acceleration alone reaches the
+        tyres' lateral peak: (12f) a_perp = mu g / k = muy g, so mu = k max(muy) (Table 2's
+        muy as the follower assumes them; 1.54 for ``robust``)."""
+        return self.settings.planner.k * max(self.settings.follower.muy)
 
     def _car_on_new_plan(self, plan: Plan) -> bool:
         """A new plan becomes active only if the car is on it at its start."""

@@ -77,13 +77,17 @@ def violation_beyond_start(plan: Plan) -> float:
 
 
 def reference_blocked(plan: Plan, emin_now: np.ndarray, emax_now: np.ndarray, s: float,
-                      e: float, tolerance_m: float) -> bool:
+                      e: float, tolerance_m: float, from_car: bool = False) -> bool:
     """Whether the reference in use, ``plan``, leaves the drivable area (12c) as known now
     (``emin_now``, ``emax_now`` at its nodes) ahead of the car at ``s`` while the car still
     moves on it: a plan made for an obstacle edge that has since moved, or the straight
     braking of detection (plan 0: along the path at the car's ``e``) that does not stop short
-    of the obstacle."""
+    of the obstacle. ``from_car`` (a solved plan): its path shifted by the car's lateral
+    distance from it at ``s``, e - e_plan(s), where the car would pass if it kept that
+    distance (``ControllerSettings.refusal_from_car``)."""
     path = np.full(len(plan.s_nodes), e) if plan.plan_id <= 0 else plan.e
+    if from_car and plan.plan_id > 0:
+        path = path + (e - plan.state_at(s)[0])
     outside = np.maximum(emin_now - path, path - emax_now) > tolerance_m
     return bool(np.any(outside & (plan.s_nodes >= s) & (plan.w > 0.0)))
 

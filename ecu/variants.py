@@ -13,8 +13,9 @@
   (``ROBUST_REPLAN_DISTANCE_M``), a smaller step S of the yaw-moment multiplier (24)
   (``ROBUST_LAMBDA_STEP``), the plans' heading to the road bounded
   (``ROBUST_HEADING_LIMIT_RAD``), a larger friction-ellipse ratio k in the planner and the
-  follower (``ROBUST_ELLIPSE_RATIO``) and a feedback of the car's distance from its plan's
-  path (``ROBUST_PATH_FEEDBACK_RADPS``) (docs/controller.md, the controller variants).
+  follower (``ROBUST_ELLIPSE_RATIO``), a feedback of the car's distance from its plan's
+  path (``ROBUST_PATH_FEEDBACK_RADPS``) and the friction refusal judged from where the car is
+  (``ControllerSettings.refusal_from_car``) (docs/controller.md, the controller variants).
 
 The friction estimate ``mu_hat`` is the planner's nominal friction (Table 3: 1.07, 90 % of the
 lumped longitudinal friction of Table 2's tyres). An ECU that estimates a wetter road
@@ -96,7 +97,7 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
     also gets ``ROBUST_ROAD_MARGIN_M``, ``ROBUST_YAW_MOMENT_LIMIT_SCALE``,
     ``ROBUST_REPLAN_DISTANCE_M``, ``ROBUST_LAMBDA_STEP``, ``ROBUST_HEADING_LIMIT_RAD``,
     ``ROBUST_ELLIPSE_RATIO`` and ``ROBUST_PATH_FEEDBACK_RADPS`` where ``base`` leaves the
-    paper's values, and ``handover_hold_steering``."""
+    paper's values, and ``handover_hold_steering`` and ``refusal_from_car``."""
     from .controller import ControllerSettings
     from .follower import FollowerParams
     from .planner import PlannerParams
@@ -130,7 +131,7 @@ def controller_settings(kind: str = "paper", mu_hat: float | None = None,
             follower = replace(follower, k_ellipse=ROBUST_ELLIPSE_RATIO)
         feedback = settings.path_feedback_radps
         settings = replace(settings, planner=planner, follower=follower,
-                           handover_hold_steering=True,
+                           handover_hold_steering=True, refusal_from_car=True,
                            path_feedback_radps=(ROBUST_PATH_FEEDBACK_RADPS if feedback is None
                                                 else feedback))
     return settings

@@ -11,10 +11,12 @@ import sys
 import numpy as np
 import pytest
 
+from bus_tools.app.closed_loop import run_closed_loop
+from ecu.variants import controller_settings
 from plant.params import VehicleParams
 from plant.reachability import (ReachSettings, ReachabilityError, _radau_coefficients,
                                 best_margin, replay_inputs, straight_braking_guess)
-from plant.scenario import Obstacle, Scenario
+from plant.scenario import Obstacle, Scenario, load_scenario
 
 COARSE = ReachSettings(intervals_before=16, intervals_span=4, intervals_after=12)
 
@@ -86,7 +88,8 @@ def test_no_trajectory_beats_the_friction_of_a_point_mass():
 @pytest.mark.slow
 def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
     # a goals cell (70 km/h, the moose 14 m ahead at edge 1.4 m, left curve, half width 2.5):
-    # robust hits the moose by 2 cm, where the car could have kept 0.19 m from everything
+    # robust hits the moose by 6 mm, where the car could have kept 0.19 m from everything.
+    # The search starts from robust's run, then from paper's, and reports the better
     scenario_file = tmp_path / "cell.toml"
     scenario_file.write_text(
         'name = "cell"\ninitial_speed_kmh = 70.0\nroad_half_width_m = 2.5\n'
@@ -98,11 +101,15 @@ def test_reach_reports_a_run_robust_lost_that_the_car_could_pass(tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     report = json.loads(answer.read_text())
-    assert report["guess"] == "robust" and report["guess_safe"] is False
+    assert report["starts"].startswith("robust +")  # robust's run was searched from first
+    assert report["guess"] in ("robust", "paper") and report["guess_safe"] is False
     assert report["car_could"] and report["replay_safe"]
     assert 0.1 < report["margin_m"] <= (2.5 - 1.4) / 2 + 1e-6
-    assert "the car can keep" in done.stdout and "searched from robust's run (unsafe" \
-        in done.stdout
+    assert "the car can keep" in done.stdout and \
+        f"searched from {report['guess']}'s run (unsafe" in done.stdout
+    robust = run_closed_loop(load_scenario(scenario_file), controller_settings("robust"),
+                             keep_trace=False)
+    assert robust.summary["collision"]  # the run robust lost
 
 
 def test_reach_without_a_scenario_is_an_error(tmp_path):
@@ -121,14 +128,15 @@ def test_reach_over_a_sweep_searches_each_unsafe_run_and_keeps_them_when_killed(
     import signal
 
     import pyarrow.parquet as pq
-    # four goals cells for robust at 70 km/h with the moose 14 m ahead at edge 1.4 m: on the
-    # left curve it hits the moose by 1-2 cm (unsafe), on the straight road it passes (safe:
-    # nothing to search)
+    # four goals cells for robust at 70 km/h with the moose 14 m ahead, half width 2.5 m: on
+    # the left curve it hits the moose (unsafe: by 6 mm at edge 1.4 m, where the car could
+    # pass, and by 0.37 m at edge 1.8 m), on the right curve it passes (safe: nothing to
+    # search)
     spec = tmp_path / "four.toml"
     spec.write_text('name = "four"\nbase = "straight"\n[axes]\n'
                     'initial_speed_kmh = [70.0]\n"obstacle.from_s_m" = [14.0]\n'
-                    '"obstacle.edge_m" = [1.4]\ncurvature_per_m = [0.0, 0.006]\n'
-                    'road_half_width_m = [2.5, 3.5]\n[run]\ncontroller = "robust"\n')
+                    '"obstacle.edge_m" = [1.4, 1.8]\ncurvature_per_m = [-0.006, 0.006]\n'
+                    'road_half_width_m = [2.5]\n[run]\ncontroller = "robust"\n')
     out = tmp_path / "out"
     cli = [sys.executable, "-m", "bus_tools.app.cli"]
     done = subprocess.run([*cli, "sweep", str(spec), "--out", str(out), "--workers", "1", "-q"],

@@ -100,15 +100,22 @@ def test_the_friction_refusal_keeps_robust_near_the_road_where_it_ran_away():
     assert any(plan.mu > mu_limit for plan in paper.controller.plans)
     assert any(plan.mu > mu_limit for plan in without.controller.plans)
     assert paper.summary["max_past_edge_m"] > 2.0 and without.summary["max_past_edge_m"] > 2.0
-    # with it, robust refuses them and stays within 2 m of the road; it flies none but its
-    # first plan, from detection, which the refusal takes because the straight braking it
-    # replaces would hit the moose (the reference in use is blocked; with robust's k 1.6 that
-    # plan needs mu 1.11)
+    # with it, robust refuses them and stays within 2 m of the road. Judging its plans as
+    # planned, it flies none but its first, from detection, which the refusal takes because
+    # the straight braking it replaces would hit the moose (the reference in use is blocked;
+    # with robust's k 1.6 that plan needs mu 1.11). Judged from the car (refusal_from_car),
+    # it takes later ones the car lags too, but none beyond k max(muy)
     refused = [ev for ev in robust.controller.safety_events if ev.kind == "friction_refused"]
     assert refused and robust.summary["safety"]["plans_refused"] >= len(refused)
-    assert [plan.plan_id for plan in robust.controller.plans if plan.mu > mu_limit] in ([], [1])
-    assert robust.summary["max_past_edge_m"] <= 2.0
-    assert "stopped" in robust.summary["end_reason"] or "end_s" in robust.summary["end_reason"]
+    as_planned = run_closed_loop(cell, replace(robust_settings, refusal_from_car=False),
+                                 keep_trace=False)
+    assert [plan.plan_id for plan in as_planned.controller.plans
+            if plan.mu > mu_limit] in ([], [1])
+    peak = robust_settings.planner.k * max(robust_settings.follower.muy)
+    assert max(plan.mu for plan in robust.controller.plans) <= peak
+    for run in (robust, as_planned):
+        assert run.summary["max_past_edge_m"] <= 2.0
+        assert "stopped" in run.summary["end_reason"] or "end_s" in run.summary["end_reason"]
 
 
 def test_the_predictive_obstacle_changes_nothing_for_a_standing_moose():
@@ -260,3 +267,51 @@ def test_robust_feeds_back_its_distance_from_the_plan_where_the_car_fell_below_i
     on_plan = columns["plan_id"] > 0
     limit = planner.mu_hat * planner.gravity_mps2 / planner.k
     assert np.max(np.abs(columns["a_perp_ref"][on_plan])) <= limit + 1e-9
+
+
+def test_robust_judges_a_plan_it_lags_from_where_the_car_is_where_it_followed_it_into_moose():
+    # 100 km/h, the moose 22 m ahead at edge 1.0 m on a left curve, half width 2.5 m (a goals
+    # cell): the swerve goes to the inside of the curve, and the first plan already needs
+    # mu 1.24 > mu_hat. The car lags it; every later plan, from where the car is, needs more
+    # and is refused while the first one still clears the moose as planned: the car follows
+    # it into the moose by 1 cm. Judged from where the car is, the first plan is blocked
+    # once the car's distance below it would take it inside the edge, and the later plans
+    # are taken (docs/controller.md, the controller variants)
+    cell = _cell(100.0, 22.0, 1.0, 2.5, kappa_per_m=0.006)
+    robust_settings = controller_settings("robust")
+    mu_hat = robust_settings.planner.mu_hat
+    runs = {name: run_closed_loop(cell, settings, keep_trace=False)
+            for name, settings in (("from the car", robust_settings),
+                                   ("as planned", replace(robust_settings,
+                                                          refusal_from_car=False)))}
+    assert runs["as planned"].summary["collision"]
+    assert not runs["from the car"].summary["collision"]
+    assert not runs["from the car"].summary["off_road"]
+
+    def over_friction_plans_used(run):
+        excess = run.controller.settings.friction_excess
+        return [record.plan_id for record in run.controller.records
+                if record.used and record.mu > mu_hat * (1.0 + excess)]
+
+    assert over_friction_plans_used(runs["as planned"]) == [1]
+    assert over_friction_plans_used(runs["from the car"])[:2] == [1, 2]
+
+
+def test_judged_from_the_car_robust_takes_no_plan_beyond_the_tyres_lateral_peak(monkeypatch):
+    # 100 km/h, the moose 16 m ahead at edge 1.6 m on a right curve, half width 2.5 m (a cell
+    # of examples/sweeps/grid144.toml, beyond the car: it hits the moose either way). Judged
+    # from the car, the plan in use is blocked, and the new plans ask for more lateral
+    # acceleration than any tyre gives; taken, they turn the car 2.5 m past the far edge.
+    # A plan is taken that way only within mu <= k max(muy), the tyres' lateral peak in the
+    # plans' ellipse (12f) (docs/controller.md, the controller variants)
+    from ecu.controller import Controller
+    cell = _cell(100.0, 16.0, 1.6, 2.5, kappa_per_m=-0.005)
+    robust_settings = controller_settings("robust")
+    peak = robust_settings.planner.k * max(robust_settings.follower.muy)
+    assert peak == pytest.approx(1.538, abs=1e-3)
+    capped = run_closed_loop(cell, robust_settings, keep_trace=False).summary
+    monkeypatch.setattr(Controller, "_tyre_lateral_peak_mu", lambda self: float("inf"))
+    uncapped = run_closed_loop(cell, robust_settings, keep_trace=False).summary
+    assert uncapped["max_past_edge_m"] > 2.0
+    assert capped["max_past_edge_m"] < 2.0
+    assert capped["end_reason"].startswith(("nearly stopped", "end_s"))

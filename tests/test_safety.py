@@ -58,6 +58,26 @@ def test_a_plan_clear_of_the_obstacle_as_known_now_is_not_blocked():
     assert not reference_blocked(plan, np.where(in_span, 2.3, emin), emax, 23.0, 2.0, 0.05)
 
 
+def test_from_the_car_a_plan_is_blocked_where_the_car_would_pass_at_its_distance_from_it():
+    plan = straight_plan(e0=1.62)  # at e = 1.62 m, 2 cm clear of an edge at 1.6 m
+    emin, emax = np.full(len(plan.s_nodes), -2.5), np.full(len(plan.s_nodes), 2.5)
+    in_span = (plan.s_nodes >= 20.0) & (plan.s_nodes <= 22.0)
+    edge = np.where(in_span, 1.6, emin)
+    # the car 3 cm below the plan: as planned it clears, from the car it does not
+    assert not reference_blocked(plan, edge, emax, 12.0, 1.59, 0.0)
+    assert reference_blocked(plan, edge, emax, 12.0, 1.59, 0.0, from_car=True)
+    # 1 cm below it still clears; 3 cm above it, the far edge is still 0.85 m away
+    assert not reference_blocked(plan, edge, emax, 12.0, 1.61, 0.0, from_car=True)
+    assert not reference_blocked(plan, edge, emax, 12.0, 1.65, 0.0, from_car=True)
+    # plan 0 runs at the car's e anyway
+    braking = braking_plan(10.0, 20.0, P)
+    emin0 = np.full(len(braking.s_nodes), -2.5)
+    edge0 = np.where((braking.s_nodes >= 20.0) & (braking.s_nodes <= 22.0), 1.6, emin0)
+    emax0 = np.full(len(braking.s_nodes), 2.5)
+    for from_car in (False, True):
+        assert not reference_blocked(braking, edge0, emax0, 10.0, 1.7, 0.0, from_car)
+
+
 def test_straight_braking_is_blocked_only_if_it_reaches_the_obstacle_in_the_car_s_lane():
     braking = braking_plan(10.0, 20.0, P)  # 20 m/s: stops after 19 m, at s = 29 m
     assert braking.plan_id == 0

@@ -22,6 +22,7 @@ def test_the_paper_and_aeb_keep_the_papers_planner_and_follower():
         assert settings.planner == PlannerParams() and settings.follower == FollowerParams()
         assert not settings.handover_hold_steering  # the paper's follower steers to the end
         assert settings.path_feedback_radps is None  # it follows the plan's accelerations
+        assert not settings.refusal_from_car  # the refusal judges the plan as planned
 
 
 def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_with_any_friction():
@@ -46,6 +47,7 @@ def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_w
     assert robust.handover_hold_steering and not ControllerSettings().handover_hold_steering
     assert robust.path_feedback_radps == ROBUST_PATH_FEEDBACK_RADPS == 6.0
     assert ControllerSettings().path_feedback_radps is None
+    assert robust.refusal_from_car and not ControllerSettings().refusal_from_car
     wet = controller_settings("robust", 0.8)
     assert wet.planner.mu_hat == 0.8 and wet.planner.road_margin_m == ROBUST_ROAD_MARGIN_M
     assert wet.follower.yaw_moment_limit_scale == ROBUST_YAW_MOMENT_LIMIT_SCALE
@@ -53,7 +55,7 @@ def test_robust_gets_its_margin_yaw_limit_replanning_ellipse_and_steering_hold_w
     assert wet.follower.step_s == ROBUST_LAMBDA_STEP
     assert wet.planner.heading_limit_rad == ROBUST_HEADING_LIMIT_RAD
     assert wet.planner.k == wet.follower.k_ellipse == ROBUST_ELLIPSE_RATIO
-    assert wet.path_feedback_radps == ROBUST_PATH_FEEDBACK_RADPS
+    assert wet.path_feedback_radps == ROBUST_PATH_FEEDBACK_RADPS and wet.refusal_from_car
     assert wet.follower.mux[0] == pytest.approx(FollowerParams().mux[0] * 0.8 / 1.07)
 
 
