@@ -28,7 +28,8 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from bus_tools.host.compiler import JIT_FLAGS, NO_COMPILE_ENV, jit_compiler, jit_directory
+from bus_tools.host.compiler import (JIT_FLAGS, NO_COMPILE_ENV, in_place_evaluator, jit_compiler,
+                                     jit_directory)
 
 log = logging.getLogger(__name__)
 
@@ -319,18 +320,57 @@ def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: fl
                         state_now: np.ndarray, s_target: float, step_m: float = 0.1
                         ) -> np.ndarray:
     """Integrate (8) from the current [e, sigma, w] at ``s_now`` to ``s_target`` with the
-    inputs of ``plan`` (forward Euler in small steps)."""
-    x = np.array(state_now, dtype=float)
+    inputs of ``plan`` (forward Euler in small steps). On Python floats: the same operations
+    as numpy's element-wise x + ds dx, a sixth of the time (a test compares the bits)."""
+    e, sigma, w = (float(v) for v in np.asarray(state_now, dtype=float).ravel())
     s = s_now
     while s < s_target - 1e-9:
         ds = min(step_m, s_target - s)
         av, a_perp, _ = plan.reference_at(s)
-        de, dsig, dw = particle_rhs(params, (float(x[0]), float(x[1]), float(max(x[2], 1e-3))),
-                                    (av, a_perp), kappa_of_s(s))
-        x = x + ds * np.array([de, dsig, dw])
-        x[2] = max(x[2], 0.0)
+        de, dsig, dw = particle_rhs(params, (e, sigma, max(w, 1e-3)), (av, a_perp),
+                                    kappa_of_s(s))
+        e, sigma, w = e + ds * de, sigma + ds * dsig, w + ds * dw
+        w = max(w, 0.0)
         s += ds
-    return x
+    return np.array([e, sigma, w])
+
+
+class SolverCall:
+    """One nlpsol evaluated in place (``bus_tools.host.compiler.in_place_evaluator``): the
+    arguments copied into arrays made once, the results read from arrays made once. The dict
+    call ``solver(**args)`` converts its eight arguments to DM and its six results back, about
+    0.45 ms a plan beside fatrop's 10 (docs/controller.md, the back ends); the same inputs
+    give the same bits either way (a test). An argument left out takes the solver's default,
+    as in the dict call."""
+
+    def __init__(self, solver: ca.Function) -> None:
+        self.solver = solver
+        self.names_in = solver.name_in()
+        self.names_out = solver.name_out()
+        self._defaults = [solver.default_in(i) for i in range(solver.n_in())]
+        self._in = [np.zeros(solver.nnz_in(i)) for i in range(solver.n_in())]
+        self._out = [np.zeros(solver.nnz_out(i)) for i in range(solver.n_out())]
+        self._evaluate, self._buffer = in_place_evaluator(solver, self._in, self._out)
+
+    def __call__(self, **args) -> dict[str, np.ndarray]:
+        """The results by name (new arrays), as ``solver(**args)`` gives them as DM."""
+        unknown = set(args) - set(self.names_in)
+        if unknown:
+            raise ValueError(f"solver arguments {sorted(unknown)}: expected some of "
+                             f"{self.names_in}")
+        for name, memory, default in zip(self.names_in, self._in, self._defaults):
+            value = args.get(name)
+            if value is None:
+                memory.fill(default)
+            else:
+                memory[:] = np.ravel(value)
+        self._evaluate()
+        return {name: memory.copy() for name, memory in zip(self.names_out, self._out)}
+
+    def stats(self) -> dict:
+        """The solver's statistics of the last call (the buffer has its own memory object:
+        ``solver.stats()`` would not see this call)."""
+        return self._buffer.stats()
 
 
 @dataclass
@@ -392,6 +432,7 @@ class MotionPlanner:
         self._g_per_stage = hard.g_per_stage
         self._objective_scale = hard.objective_scale
         self._ix_all, self._ix, self._iu, self._imu = hard.ix_all, hard.ix, hard.iu, hard.imu
+        self._calls: dict[int, SolverCall] = {}  # by id of the solver, made at its first use
 
     def _build_nlp(self, soft: bool, compiler: str | None) -> "_Nlp":
         """(12) as a parametric nlpsol. ``soft``: the best-effort variant, where (12c) becomes
@@ -745,13 +786,12 @@ class MotionPlanner:
             e=e, sigma=z[nlp.ix[:, 1]], w=z[nlp.ix[:, 2]],
             av=z[nlp.iu[:, 0]], a_perp=z[nlp.iu[:, 1]],
             mu=float(z[nlp.imu[0]]) + self._mu_offset,
-            objective=float(sol["f"]) / nlp.objective_scale, status=status, success=success,
+            objective=float(sol["f"][0]) / nlp.objective_scale, status=status, success=success,
             iterations=iterations, solve_s=solve_s, max_violation=violation,
             attempts=attempts,
             start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax),
             kappa=np.asarray(kappa), best_effort=soft, bound_violation_m=bound_violation,
-            primal=z, lam_x=np.asarray(sol["lam_x"]).ravel(),
-            lam_g=np.asarray(sol["lam_g"]).ravel())
+            primal=z, lam_x=sol["lam_x"], lam_g=sol["lam_g"])
         self._next_id += 1
         log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f%s", plan.plan_id, start_s_m,
                   status, solve_s * 1e3, plan.iterations, plan.mu,
@@ -761,13 +801,16 @@ class MotionPlanner:
     def _attempt(self, solver: ca.Function, args: dict, lbx: np.ndarray, ubx: np.ndarray,
                  max_iter: int, nlp: _Nlp | None = None):
         nlp = nlp or self._hard
+        call = self._calls.get(id(solver))
+        if call is None:
+            call = self._calls[id(solver)] = SolverCall(solver)
         t0 = time.perf_counter()
-        sol = solver(**args)
+        sol = call(**args)
         solve_s = time.perf_counter() - t0
-        stats = solver.stats()
-        z = np.asarray(sol["x"]).ravel()
+        stats = call.stats()
+        z = sol["x"]
         status = str(stats.get("return_status", "unknown"))
-        g = np.asarray(sol["g"]).ravel()
+        g = sol["g"]
         violation = max(float(np.max(np.maximum(nlp.lbg - g, 0.0), initial=0.0)),
                         float(np.max(np.maximum(g - nlp.ubg, 0.0), initial=0.0)),
                         float(np.max(np.maximum(lbx - z, 0.0), initial=0.0)),

@@ -265,3 +265,40 @@ def test_the_heading_limit_bounds_sigma_and_widens_to_a_steeper_start():
     assert plan_is_usable(steep) and steep.sigma[0] == pytest.approx(0.45)
     assert np.max(np.abs(steep.sigma)) <= 0.45 + 1e-6
     assert steep.mu == pytest.approx(P.mu_hat, abs=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["ipopt", "ipopt-tuned", "fatrop"])
+def test_the_in_place_solver_call_gives_the_dict_calls_bits(backend):
+    """SolverCall (the planner's call of its nlpsol through a buffer) against the dict call
+    ``solver(**args)`` it replaces, on the same arguments: a cold start, a warm start with
+    multipliers (which ipopt-tuned uses) and a start with an argument left to its default."""
+    from ecu.planner import SolverCall, SolverSettings
+    pl = MotionPlanner(settings=SolverSettings(backend=backend, jit=False))
+    first = solve(pl, 2.0, np.array([0.0, 0.0, 24.0**2]), obstacle=MOOSE)
+    nodes = pl.node_positions(4.0)
+    kappa, emin, emax = drivable_bounds(STRAIGHT, MOOSE, nodes, 0.0)
+    state = predict_start_state(P, first, STRAIGHT.kappa_at, 2.0, first.start_state, 4.0)
+    captured = []
+    original = pl._attempt
+
+    def capture(solver, args, *rest, **kwargs):
+        captured.append((solver, dict(args)))
+        return original(solver, args, *rest, **kwargs)
+
+    pl._attempt = capture
+    warm = pl.solve(4.0, state, kappa, emin, emax, previous=first)
+    assert plan_is_usable(warm)
+    solver, args = captured[0]
+    cold = {name: value for name, value in args.items() if name not in ("lam_x0", "lam_g0")}
+    with_lam = {**cold, "lam_x0": first.lam_x, "lam_g0": first.lam_g}
+    call = SolverCall(solver)
+    for arguments in (args, cold, with_lam):
+        expected = solver(**arguments)
+        got = call(**arguments)
+        assert set(got) == set(expected)
+        for name, value in expected.items():
+            assert got[name].tobytes() == np.asarray(value, dtype=float).ravel().tobytes(), name
+        assert call.stats()["iter_count"] == solver.stats()["iter_count"]
+    with pytest.raises(ValueError, match="lam_z0"):
+        call(**cold, lam_z0=np.zeros(3))
+

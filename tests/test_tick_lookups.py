@@ -1,5 +1,6 @@
-"""The 1 ms step's look-ups, rewritten on Python floats for speed, against what they replace
-(numpy's interp, the min/max forms): the same bits."""
+"""The 1 ms step's look-ups and the start-state prediction, rewritten on Python floats for
+speed, against what they replace (numpy's interp, the min/max forms, array arithmetic): the same
+bits."""
 
 from __future__ import annotations
 
@@ -10,8 +11,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ecu.constraints import RoadKnowledge
 from ecu.follower import Measurement
-from ecu.planner import Plan, PlannerParams, braking_plan, interpolate
+from ecu.planner import (Plan, PlannerParams, braking_plan, interpolate, particle_rhs,
+                         predict_start_state)
 from ecu.safety import PlanMonitorParams, plan_bounds_at, plan_departure
 from plant.model import _ONE_SUBSTEP_SPEED_PER_S, PlantModel
 from plant.scenario import BUILTIN_SCENARIOS
@@ -163,3 +166,36 @@ def test_the_plants_sample_carries_every_field_of_the_ecus_measurement():
     sample = world.sample()
     for field in fields(Measurement):
         assert hasattr(sample, field.name), field.name
+
+
+def test_the_start_state_prediction_on_floats_is_the_numpy_forms_bits():
+    """predict_start_state steps (8) on Python floats; the numpy form it replaces (an array
+    x + ds dx per step) gives the same bits, on a straight and a curved road, from starts with
+    and without a lateral offset, heading and speed."""
+
+    def numpy_form(plan, kappa_of_s, s_now, state_now, s_target, step_m=0.1):
+        x = np.array(state_now, dtype=float)
+        s = s_now
+        while s < s_target - 1e-9:
+            ds = min(step_m, s_target - s)
+            av, a_perp, _ = plan.reference_at(s)
+            de, dsig, dw = particle_rhs(params, (float(x[0]), float(x[1]), float(max(x[2], 1e-3))),
+                                        (av, a_perp), kappa_of_s(s))
+            x = x + ds * np.array([de, dsig, dw])
+            x[2] = max(x[2], 0.0)
+            s += ds
+        return x
+
+    params = PlannerParams()
+    rng = np.random.default_rng(3)
+    straight = RoadKnowledge((0.0,), (0.0,), 2.5, -2.5)
+    curved = RoadKnowledge((0.0, 30.0), (0.0, -0.006), 2.5, -2.5)
+    for seed in range(40):
+        start = float(rng.uniform(0.0, 60.0))
+        plan = random_plan(seed, start)
+        state = np.array([rng.normal(0.0, 1.0), rng.normal(0.0, 0.2), rng.uniform(0.5, 900.0)])
+        for road in (straight, curved):
+            for target in (start + 2.0, start + 1.0, start + 0.05):
+                got = predict_start_state(params, plan, road.kappa_at, start, state, target)
+                assert got.tobytes() == numpy_form(plan, road.kappa_at, start, state,
+                                                   target).tobytes()
