@@ -21,6 +21,7 @@ import bisect
 import logging
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -341,7 +342,8 @@ class SolverCall:
     call ``solver(**args)`` converts its eight arguments to DM and its six results back, about
     0.45 ms a plan beside fatrop's 10 (docs/controller.md, the back ends); the same inputs
     give the same bits either way (a test). An argument left out takes the solver's default,
-    as in the dict call."""
+    as in the dict call. Not for two threads at once: the buffer has one memory object
+    (``MotionPlanner`` keeps one per thread)."""
 
     def __init__(self, solver: ca.Function) -> None:
         self.solver = solver
@@ -432,7 +434,9 @@ class MotionPlanner:
         self._g_per_stage = hard.g_per_stage
         self._objective_scale = hard.objective_scale
         self._ix_all, self._ix, self._iu, self._imu = hard.ix_all, hard.ix, hard.iu, hard.imu
-        self._calls: dict[int, SolverCall] = {}  # by id of the solver, made at its first use
+        # a SolverCall has one memory object: one per thread and solver, made at first use (a
+        # Dask worker with several threads shares this planner between its runs)
+        self._thread_calls = threading.local()
 
     def _build_nlp(self, soft: bool, compiler: str | None) -> "_Nlp":
         """(12) as a parametric nlpsol. ``soft``: the best-effort variant, where (12c) becomes
@@ -801,9 +805,12 @@ class MotionPlanner:
     def _attempt(self, solver: ca.Function, args: dict, lbx: np.ndarray, ubx: np.ndarray,
                  max_iter: int, nlp: _Nlp | None = None):
         nlp = nlp or self._hard
-        call = self._calls.get(id(solver))
+        calls = getattr(self._thread_calls, "calls", None)
+        if calls is None:
+            calls = self._thread_calls.calls = {}
+        call = calls.get(id(solver))
         if call is None:
-            call = self._calls[id(solver)] = SolverCall(solver)
+            call = calls[id(solver)] = SolverCall(solver)
         t0 = time.perf_counter()
         sol = call(**args)
         solve_s = time.perf_counter() - t0

@@ -302,3 +302,27 @@ def test_the_in_place_solver_call_gives_the_dict_calls_bits(backend):
     with pytest.raises(ValueError, match="lam_z0"):
         call(**cold, lam_z0=np.zeros(3))
 
+
+
+def test_two_threads_on_one_planner_get_the_plans_one_thread_gets():
+    """A Dask worker with several threads shares its planner between runs, and IPOPT releases
+    the GIL while it solves: each thread calls the solver through a buffer of its own."""
+    import threading
+    from ecu.planner import SolverSettings
+    pl = MotionPlanner(settings=SolverSettings(backend="ipopt"))
+    starts = [np.array([0.0, 0.0, v**2]) for v in (20.0, 22.0, 24.0, 26.0)]
+    alone = [solve(pl, 2.0, state, obstacle=MOOSE).e.tobytes() for state in starts]
+    together: dict[int, list[bytes]] = {}
+    barrier = threading.Barrier(2)
+
+    def worker(k: int) -> None:
+        barrier.wait()
+        together[k] = [solve(pl, 2.0, state, obstacle=MOOSE).e.tobytes()
+                       for state in starts[k::2]]
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in (0, 1)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert together[0] == alone[0::2] and together[1] == alone[1::2]
