@@ -98,6 +98,14 @@ BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
 FATROP_OBJECTIVE_SCALE = 1e-4
 
 
+def fatrop_objective_factor(start_w_m2ps2: float, reference_w_m2ps2: float) -> float:
+    """fatrop: the factor on ``FATROP_OBJECTIVE_SCALE`` for a plan from ``start_w_m2ps2``:
+    reference / w below the reference, else 1 (``SolverSettings.fatrop_reference_w``)."""
+    if reference_w_m2ps2 <= 0.0 or start_w_m2ps2 >= reference_w_m2ps2:
+        return 1.0
+    return reference_w_m2ps2 / start_w_m2ps2
+
+
 @dataclass(frozen=True)
 class SolverSettings:
     """Which NLP back end solves (12), and how."""
@@ -133,6 +141,14 @@ class SolverSettings:
     (12), another variable): c_mu (mu - mu_hat)^2 with c_mu = 1e10 has a gradient of
     2 c_mu ulp(mu) = 4.4e-6 per unit in the last place of mu near 1.07, more than IPOPT's
     tolerance allows, while dmu ~ 1e-7 carries its own 16 digits. False: mu itself."""
+    fatrop_reference_w: float = 250.0
+    """fatrop only, m^2/s^2: a plan that starts below this w has its scaled objective
+    multiplied by reference / w (``fatrop_objective_factor``), so that it stays as large as
+    at 57 km/h. An interior point stops off its active bounds by about mu / lambda, and the
+    objective's error that leaves is about the same in absolute terms on every plan: relative
+    to the objective, which is about the sum of w over the nodes, it grows as 1 / w, to 8e-6
+    at w = 10 with the scale alone (docs/controller.md, solver back ends). Plans from w at or
+    above the reference are the same bits as without it; 0 turns it off."""
     jit: bool | None = None
     """Compile the NLP's functions (objective, constraints, their derivatives) to C with -O3.
     None: for fatrop, when ccache and a C compiler are found (the first build compiles for
@@ -530,10 +546,16 @@ class MotionPlanner:
         if soft and not per_stage:
             blocks += [sl_vec, sh_vec]
         z = ca.vertcat(*blocks)
-        params_vec = ca.vertcat(par_x0, par_kappa, par_emin, par_emax)
         objective_scale = FATROP_OBJECTIVE_SCALE if per_stage else 1.0
-        nlp = {"x": z, "f": objective * objective_scale, "g": ca.vertcat(*constraints),
-               "p": params_vec}
+        if per_stage:
+            # a factor of its own after the constant scale: at 1 the same bits as without it
+            par_factor = ca.SX.sym("objective_factor")
+            params_vec = ca.vertcat(par_x0, par_kappa, par_emin, par_emax, par_factor)
+            scaled_objective = objective * objective_scale * par_factor
+        else:
+            params_vec = ca.vertcat(par_x0, par_kappa, par_emin, par_emax)
+            scaled_objective = objective * objective_scale
+        nlp = {"x": z, "f": scaled_objective, "g": ca.vertcat(*constraints), "p": params_vec}
         plugin = "fatrop" if per_stage else "ipopt"
         options = self._solver_options(equality)
         if per_stage:
@@ -745,8 +767,14 @@ class MotionPlanner:
         # the start node is fixed: its e may lie outside [emin, emax] only if the car already is
         lbx[nlp.ix[0, 0]] = ubx[nlp.ix[0, 0]] = start_state[0]
 
+        parameters = [start_state, kappa, emin, emax]
+        objective_factor = 1.0
+        if self._mu_per_stage:
+            objective_factor = fatrop_objective_factor(float(start_state[2]),
+                                                       self.settings.fatrop_reference_w)
+            parameters.append([objective_factor])
         args = {"lbx": lbx, "ubx": ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
-                "p": np.concatenate([start_state, kappa, emin, emax])}
+                "p": np.concatenate(parameters)}
         warm = previous is not None and previous.primal is not None and self.settings.warm_start
         if warm and previous.best_effort == soft:
             x0 = self._shifted(previous, start_s_m, previous.primal, nlp)
@@ -790,7 +818,8 @@ class MotionPlanner:
             e=e, sigma=z[nlp.ix[:, 1]], w=z[nlp.ix[:, 2]],
             av=z[nlp.iu[:, 0]], a_perp=z[nlp.iu[:, 1]],
             mu=float(z[nlp.imu[0]]) + self._mu_offset,
-            objective=float(sol["f"][0]) / nlp.objective_scale, status=status, success=success,
+            objective=float(sol["f"][0]) / nlp.objective_scale / objective_factor,
+            status=status, success=success,
             iterations=iterations, solve_s=solve_s, max_violation=violation,
             attempts=attempts,
             start_state=start_state, emin=np.asarray(emin), emax=np.asarray(emax),

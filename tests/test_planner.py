@@ -326,3 +326,38 @@ def test_two_threads_on_one_planner_get_the_plans_one_thread_gets():
     for thread in threads:
         thread.join()
     assert together[0] == alone[0::2] and together[1] == alone[1::2]
+
+
+def test_fatrop_objective_factor_is_one_from_the_reference_up():
+    from ecu.planner import fatrop_objective_factor
+    assert fatrop_objective_factor(250.0, 250.0) == 1.0
+    assert fatrop_objective_factor(600.0, 250.0) == 1.0
+    assert fatrop_objective_factor(10.0, 250.0) == 25.0
+    assert fatrop_objective_factor(10.0, 0.0) == 1.0  # off
+
+
+def test_fatrop_plans_near_standstill_agree_with_ipopt_to_1e_6_with_the_objective_factor():
+    """The last plans before standstill (w 10-57 m^2/s^2, the straight scenario's s = 40-44 m):
+    with the constant scale alone fatrop stops off its active bounds by an objective error of
+    2e-6 to 8e-6 relative; scaled up by reference / w, within 1e-6. From w above the
+    reference the plans are the same bits with and without it."""
+    from ecu.planner import SolverSettings
+    reference = MotionPlanner(settings=SolverSettings(backend="ipopt", tol=1e-12))
+    scaled = MotionPlanner(settings=SolverSettings(backend="fatrop", jit=False))
+    unscaled = MotionPlanner(settings=SolverSettings(backend="fatrop", jit=False,
+                                                     fatrop_reference_w=0.0))
+    unscaled_errors = []
+    for start_s, state in ((44.0, [-0.63, -0.18, 10.83]), (42.0, [0.0, -0.29, 33.2]),
+                           (40.0, [0.62, -0.25, 56.9]), (30.0, [0.0, 0.0, 9.7])):
+        best = solve(reference, start_s, np.array(state), obstacle=MOOSE)
+        assert best.success
+        plans = [solve(pl, start_s, np.array(state), obstacle=MOOSE) for pl in (scaled, unscaled)]
+        assert all(plan_is_usable(plan) for plan in plans)
+        errors = [abs(plan.objective - best.objective) / best.objective for plan in plans]
+        assert errors[0] <= 1e-6, (start_s, errors)
+        unscaled_errors.append(errors[1])
+    assert min(unscaled_errors) > 1.5e-6  # what the factor is for
+    fast = np.array([0.0, 0.0, 24.0**2])
+    plans = [solve(pl, 2.0, fast, obstacle=MOOSE) for pl in (scaled, unscaled)]
+    assert plans[0].primal.tobytes() == plans[1].primal.tobytes()
+    assert plans[0].objective == plans[1].objective
