@@ -148,7 +148,8 @@ class SolverSettings:
     objective's error that leaves is about the same in absolute terms on every plan: relative
     to the objective, which is about the sum of w over the nodes, it grows as 1 / w, to 8e-6
     at w = 10 with the scale alone (docs/controller.md, solver back ends). Plans from w at or
-    above the reference are the same bits as without it; 0 turns it off."""
+    above the reference, and best-effort plans, are the same bits as without it; 0 turns it
+    off."""
     jit: bool | None = None
     """Compile the NLP's functions (objective, constraints, their derivatives) to C with -O3.
     None: for fatrop, when ccache and a C compiler are found (the first build compiles for
@@ -770,8 +771,10 @@ class MotionPlanner:
         parameters = [start_state, kappa, emin, emax]
         objective_factor = 1.0
         if self._mu_per_stage:
-            objective_factor = fatrop_objective_factor(float(start_state[2]),
-                                                       self.settings.fatrop_reference_w)
+            # not on the best-effort problem: its slacks' weight c_bound sets its scale there
+            if not soft:
+                objective_factor = fatrop_objective_factor(float(start_state[2]),
+                                                           self.settings.fatrop_reference_w)
             parameters.append([objective_factor])
         args = {"lbx": lbx, "ubx": ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
                 "p": np.concatenate(parameters)}

@@ -361,3 +361,9 @@ def test_fatrop_plans_near_standstill_agree_with_ipopt_to_1e_6_with_the_objectiv
     plans = [solve(pl, 2.0, fast, obstacle=MOOSE) for pl in (scaled, unscaled)]
     assert plans[0].primal.tobytes() == plans[1].primal.tobytes()
     assert plans[0].objective == plans[1].objective
+    # a best-effort plan (the start 0.1 m past the left edge) keeps its own scale, slow or fast
+    for w in (30.0, 24.0**2):
+        outside = np.array([2.6, 0.0, w])
+        plans = [solve(pl, 30.0, outside) for pl in (scaled, unscaled)]
+        assert all(plan.best_effort for plan in plans)
+        assert plans[0].primal.tobytes() == plans[1].primal.tobytes()
