@@ -93,6 +93,8 @@ class PlannerParams:
 
 
 BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
+START_OUTSIDE_MODEL = "Start_Outside_Model"
+"""The status of a plan whose start lies outside the particle model (8) (not solved)."""
 # fatrop stalls at its iteration limit on the raw objective (w ~ 1e3 per node, c_mu 1e10):
 # scaled by 1e-4 it converges (the reported objective is unscaled)
 FATROP_OBJECTIVE_SCALE = 1e-4
@@ -339,7 +341,12 @@ def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: fl
                         ) -> np.ndarray:
     """Integrate (8) from the current [e, sigma, w] at ``s_now`` to ``s_target`` with the
     inputs of ``plan`` (forward Euler in small steps). On Python floats: the same operations
-    as numpy's element-wise x + ds dx, a sixth of the time (a test compares the bits)."""
+    as numpy's element-wise x + ds dx, a sixth of the time (a test compares the bits).
+
+    A car that stops on the way (w would reach 0 within a step) never reaches ``s_target``:
+    its state at the start of that step is returned with w = 0, so that the schedule hands
+    over to straight braking. (8) has a_perp / w in dsigma / ds: stepping on at w ~ 0 turned
+    sigma by hundreds of radians (docs/controller.md, the replanning schedule)."""
     e, sigma, w = (float(v) for v in np.asarray(state_now, dtype=float).ravel())
     s = s_now
     while s < s_target - 1e-9:
@@ -347,8 +354,9 @@ def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: fl
         av, a_perp, _ = plan.reference_at(s)
         de, dsig, dw = particle_rhs(params, (e, sigma, max(w, 1e-3)), (av, a_perp),
                                     kappa_of_s(s))
+        if w + ds * dw <= 0.0:  # it stops within this step: e, sigma barely move there
+            return np.array([e, sigma, 0.0])
         e, sigma, w = e + ds * de, sigma + ds * dsig, w + ds * dw
-        w = max(w, 0.0)
         s += ds
     return np.array([e, sigma, w])
 
@@ -736,6 +744,8 @@ class MotionPlanner:
         ``best_effort`` True/False chooses the problem regardless of the start."""
         p = self.params
         start_state = np.asarray(start_state, dtype=float).copy()
+        if not np.all(np.isfinite(start_state)) or abs(float(start_state[1])) >= math.pi / 2:
+            return self._outside_model(start_s_m, start_state, kappa, emin, emax)
         start_state[2] = max(start_state[2], p.w_min_m2ps2)
         if best_effort is None:
             soft = self._soft is not None and \
@@ -832,6 +842,27 @@ class MotionPlanner:
         log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f%s", plan.plan_id, start_s_m,
                   status, solve_s * 1e3, plan.iterations, plan.mu,
                   f", best effort: (12c) violated by {bound_violation:.3f} m" if soft else "")
+        return plan
+
+    def _outside_model(self, start_s_m: float, start_state: np.ndarray, kappa: np.ndarray,
+                       emin: np.ndarray, emax: np.ndarray) -> Plan:
+        """A plan not solved because its start lies outside the particle model (8): |sigma|
+        >= pi/2 (a velocity across the road or backwards, where tan sigma and 1 / cos sigma
+        are undefined) or a value that is not finite. No solver is called: fatrop 1.1.8 never
+        returned from such a start (its restoration phase failed, then it looped)."""
+        n = self.params.n_intervals
+        nan_nodes, nan_intervals = np.full(n + 1, math.nan), np.full(n, math.nan)
+        plan = Plan(
+            plan_id=self._next_id, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
+            e=nan_nodes, sigma=nan_nodes.copy(), w=nan_nodes.copy(), av=nan_intervals,
+            a_perp=nan_intervals.copy(), mu=math.nan, objective=math.nan,
+            status=START_OUTSIDE_MODEL, success=False, iterations=0, solve_s=0.0,
+            max_violation=math.inf, attempts=0, start_state=start_state,
+            emin=np.asarray(emin), emax=np.asarray(emax), kappa=np.asarray(kappa))
+        self._next_id += 1
+        log.info("plan %d at s=%.2f not solved: its start [e, sigma, w] = %s lies outside the "
+                 "particle model (|sigma| < pi/2, finite)", plan.plan_id, start_s_m,
+                 np.array2string(start_state, precision=3))
         return plan
 
     def _attempt(self, solver: ca.Function, args: dict, lbx: np.ndarray, ubx: np.ndarray,

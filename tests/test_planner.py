@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+import math
+import threading
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from ecu.constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
 from ecu.controller import plan_is_usable
-from ecu.planner import MotionPlanner, PlannerParams, braking_plan, predict_start_state
+from ecu.planner import (START_OUTSIDE_MODEL, MotionPlanner, PlannerParams, SolverSettings,
+                         braking_plan, predict_start_state)
 
 P = PlannerParams()
 STRAIGHT = RoadKnowledge((0.0,), (0.0,), 2.5, -2.5)
@@ -367,3 +373,47 @@ def test_fatrop_plans_near_standstill_agree_with_ipopt_to_1e_6_with_the_objectiv
         plans = [solve(pl, 30.0, outside) for pl in (scaled, unscaled)]
         assert all(plan.best_effort for plan in plans)
         assert plans[0].primal.tobytes() == plans[1].primal.tobytes()
+
+
+def test_a_car_that_stops_before_the_plans_start_is_predicted_stopped_not_spun():
+    """Measured in a closed loop (80 km/h, a walking moose 18 m ahead at edge 1.0 m): at
+    s = 30 m the car ran at 1.6 m/s (w = 2.44) under a plan braking at mu_hat g with a
+    lateral 1.38 m/s^2. Stepped on past w = 0, (8)'s a_perp / w turned sigma to -181 rad and
+    w back up to 56 m^2/s^2, so no hand-over, and the planner got that start."""
+    lateral = replace(braking_plan(30.0, 1.56, P), a_perp=np.full(P.n_intervals, 1.378))
+    state = predict_start_state(P, lateral, STRAIGHT.kappa_at, 30.0,
+                                np.array([1.729, 0.426, 2.44]), 32.0)
+    assert state[2] == 0.0  # stopped: the schedule hands over (0 m/s < 3 m/s)
+    assert state[1] == pytest.approx(0.426, abs=0.1)  # the heading where it stops
+    assert state[0] == pytest.approx(1.729, abs=0.1)
+    # a car that does reach the start is stepped as before, down to a small w
+    moving = predict_start_state(P, lateral, STRAIGHT.kappa_at, 30.0,
+                                 np.array([1.729, 0.426, 60.0]), 32.0)
+    assert 0.0 < moving[2] < 60.0 and abs(moving[1]) < math.pi / 2
+
+
+@functools.cache
+def _planner_of(backend: str) -> MotionPlanner:
+    return MotionPlanner(P, SolverSettings(backend=backend))
+
+
+@pytest.mark.parametrize("backend", ["ipopt", "fatrop"])
+@pytest.mark.parametrize("start", [[0.81, -181.29, 55.9], [0.0, math.pi / 2, 400.0],
+                                   [0.0, 0.0, math.nan]])
+def test_a_start_outside_the_particle_model_is_refused_without_a_solve(backend, start):
+    """|sigma| >= pi/2 (tan sigma, 1 / cos sigma in (8)) or a value that is not finite: a
+    failed plan, no solver called. fatrop 1.1.8 never returned from the first start (its
+    restoration phase failed, then it looped at full CPU): the solve runs on a thread here,
+    so that a regression fails the test instead of hanging the suite."""
+    planner = _planner_of(backend)
+    result = []
+    worker = threading.Thread(
+        target=lambda: result.append(solve(planner, 32.0, np.array(start))), daemon=True)
+    worker.start()
+    worker.join(timeout=120.0)
+    assert result, f"{backend} did not return from the start {start}"
+    plan = result[0]
+    assert plan.status == START_OUTSIDE_MODEL and plan.iterations == 0
+    assert not plan_is_usable(plan)
+    # the next plan from a start inside the model is solved as usual
+    assert plan_is_usable(solve(planner, 34.0, np.array([0.0, 0.0, 400.0])))

@@ -181,8 +181,10 @@ def test_the_start_state_prediction_on_floats_is_the_numpy_forms_bits():
             av, a_perp, _ = plan.reference_at(s)
             de, dsig, dw = particle_rhs(params, (float(x[0]), float(x[1]), float(max(x[2], 1e-3))),
                                         (av, a_perp), kappa_of_s(s))
-            x = x + ds * np.array([de, dsig, dw])
-            x[2] = max(x[2], 0.0)
+            step = x + ds * np.array([de, dsig, dw])
+            if step[2] <= 0.0:  # stops within the step: the state at its start, at w = 0
+                return np.array([x[0], x[1], 0.0])
+            x = step
             s += ds
         return x
 
