@@ -35,6 +35,10 @@ log = logging.getLogger(__name__)
 
 PLANNER_PROCESS_START_TIMEOUT_S = 300.0
 """How long the ECU waits for a planner process to build and warm up its planner."""
+CLOSE_TIMEOUT_S = 10.0
+"""How long ``SolveExecution.close`` waits for a planner process's last solve before it
+terminates the process (a plan takes milliseconds; the longest measured, 402 iterations,
+well under a second)."""
 
 WORKERS = ("thread", "process")
 
@@ -229,6 +233,29 @@ class SolveExecution:
         return Solve(plan=self.planner.solve(start_s, start_state, kappa, emin, emax,
                                              previous=previous))
 
-    def close(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
+        """Stop the worker. A solve still running is waited for up to ``timeout_s``; a planner
+        process still solving after that is terminated, so that a solve that never returns
+        (fatrop 1.1.8 once looped for good: docs/controller.md, the solver back ends) cannot
+        hold the ECU at exit. A worker thread cannot be stopped: it is waited for."""
+        if self._executor is None:
+            return
+        if self._last_future is not None and self.settings.in_planner_process:
+            try:
+                self._last_future.result(timeout=timeout_s)
+            except concurrent.futures.TimeoutError:
+                log.warning("the planner process still solves after %.1f s: terminated",
+                            timeout_s)
+                self._terminate_planner_process()
+            except Exception:  # noqa: BLE001 - its outcome no longer matters, only the exit
+                log.debug("the last solve failed while closing", exc_info=True)
+        self._executor.shutdown(wait=True, cancel_futures=True)
+
+    def _terminate_planner_process(self) -> None:
+        terminate = getattr(self._executor, "terminate_workers", None)  # Python >= 3.14
+        if terminate is not None:
+            terminate()
+            return
+        for process in list(getattr(self._executor, "_processes", {}).values()):
+            process.terminate()
+            process.join(timeout=5.0)

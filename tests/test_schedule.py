@@ -5,6 +5,7 @@ clock), the execution modes alone (ecu/execution.py), and the ECU's reading of t
 from __future__ import annotations
 
 import threading
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -344,3 +345,18 @@ def test_a_plan_status_name_maps_to_the_dbc_value():
     assert signals.plan_status_code(skipped) == table["late"]
     solved = SimpleNamespace(status="Solve_Succeeded", success=True)
     assert signals.plan_status_code(solved) == table["solved"]
+
+
+def test_closing_terminates_a_planner_process_whose_solve_never_returns(planner):
+    """fatrop 1.1.8 once looped for good inside a solve (docs/controller.md, the solver back
+    ends): ``close`` must not wait for it. A sleep an hour long stands in for that solve."""
+    execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker="process"),
+                               planner, planner.params, planner.settings)
+    processes = list(execution._executor._processes.values())
+    assert len(processes) == 1 and processes[0].is_alive()
+    execution._last_future = execution._executor.submit(time.sleep, 3600.0)
+    assert execution.busy()
+    started = time.monotonic()
+    execution.close(timeout_s=1.0)
+    assert time.monotonic() - started < 60.0
+    assert not processes[0].is_alive()
