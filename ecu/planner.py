@@ -93,6 +93,9 @@ class PlannerParams:
 
 
 BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
+RESCUE_REBALANCE_RATIO = 10.0
+"""``SolverSettings.rescue_balance``: a rescued plan is solved once more at its own objective
+balance when that is more than this many times the one it was rescued at."""
 START_OUTSIDE_MODEL = "Start_Outside_Model"
 """The status of a plan whose start lies outside the particle model (8) (not solved)."""
 # fatrop stalls at its iteration limit on the raw objective (w ~ 1e3 per node, c_mu 1e10):
@@ -133,6 +136,16 @@ class SolverSettings:
     scenarios take at most about 80 from a warm start)."""
     rescue_mu_init: float = 0.1
     """fatrop with ``rescue``: the second attempt's initial barrier parameter."""
+    rescue_balance: bool = True
+    """fatrop with ``rescue``, the paper's problem (not the best-effort one): where the first
+    attempt stopped with the friction slack's term c_mu (mu - mu_hat)^2 above the sum of w
+    (a plan that needs mu > mu_hat: the term is 1e10 dmu^2, 1.2e7 at mu = 1.105 against a sum
+    of w of about 2e4), the rescue's objective is scaled down by the ratio of the two
+    (``objective_balance``), so that its scaled objective is about as large as a plan's at
+    mu_hat. A plan so rescued whose own ratio is more than 10x nearer 1 than the one used is
+    solved once more from its own point at its own scale (a third attempt): a small scale
+    leaves the sum of w resolved to only about 1e-2 relative. The same NLP, only its scale;
+    False: the rescue at the first attempt's scale (docs/controller.md, solver back ends)."""
     best_effort: bool = True
     """Build (12) a second time with soft drivable-area bounds (12c) (an L1 slack per node and
     side, weight ``PlannerParams.c_bound``) and solve that one, instead of the paper's, when the
@@ -815,14 +828,30 @@ class MotionPlanner:
             nlp.solver, args, lbx, ubx, self._first_max_iter, nlp)
         attempts = 1
         if not success and nlp.rescue_solver is not None:
+            balance = (self.objective_balance(z, nlp)
+                       if self.settings.rescue_balance and not soft else 1.0)
             log.info("plan at s=%.2f: fatrop stopped after %d iterations (%s); rescue with "
-                     "mu_init %g", start_s_m, iterations, status, self.settings.rescue_mu_init)
-            first_iterations, first_s = iterations, solve_s
+                     "mu_init %g, objective x %.3g", start_s_m, iterations, status,
+                     self.settings.rescue_mu_init, balance)
+            total_iterations, total_s = iterations, solve_s
             sol, z, status, success, violation, iterations, solve_s = self._attempt(
-                nlp.rescue_solver, args, lbx, ubx, self.settings.max_iter, nlp)
-            iterations += first_iterations
-            solve_s += first_s
+                nlp.rescue_solver, self._with_factor(args, objective_factor * balance), lbx,
+                ubx, self.settings.max_iter, nlp)
+            total_iterations, total_s = total_iterations + iterations, total_s + solve_s
             attempts = 2
+            own = self.objective_balance(z, nlp) if success and balance < 1.0 else balance
+            if own > RESCUE_REBALANCE_RATIO * balance:
+                # resolved at the small scale only to ~1e-2 in the sum of w: once more at its own
+                third = self._with_factor(args, objective_factor * own)
+                third["x0"] = np.clip(z, lbx, ubx)
+                result = self._attempt(nlp.solver, third, lbx, ubx, self._first_max_iter, nlp)
+                total_iterations, total_s = total_iterations + result[5], total_s + result[6]
+                attempts = 3
+                if result[3]:
+                    sol, z, status, success, violation = result[:5]
+                    balance = own
+            objective_factor *= balance
+            iterations, solve_s = total_iterations, total_s
         e = z[nlp.ix[:, 0]]
         bound_violation = float(np.max(np.maximum(np.maximum(emin - e, e - emax), 0.0)[1:],
                                        initial=0.0)) if soft else 0.0
@@ -843,6 +872,24 @@ class MotionPlanner:
                   status, solve_s * 1e3, plan.iterations, plan.mu,
                   f", best effort: (12c) violated by {bound_violation:.3f} m" if soft else "")
         return plan
+
+    def objective_balance(self, z: np.ndarray, nlp: "_Nlp | None" = None) -> float:
+        """min(1, sum of w / c_mu (mu - mu_hat)^2) at the primal ``z`` (``rescue_balance``):
+        1 where the sum of w outweighs the friction slack's term (11)."""
+        nlp = nlp or self._hard
+        excess = float(z[nlp.imu[0]]) + self._mu_offset - self.params.mu_hat
+        friction_term = self.params.c_mu * excess ** 2
+        w_sum = float(np.sum(z[nlp.ix[:, 2]]))
+        return 1.0 if friction_term <= w_sum else w_sum / friction_term
+
+    @staticmethod
+    def _with_factor(args: dict, objective_factor: float) -> dict:
+        """``args`` with the objective factor (fatrop's last parameter) set: a new dict."""
+        if objective_factor == args["p"][-1]:
+            return args
+        parameters = np.array(args["p"], dtype=float)
+        parameters[-1] = objective_factor
+        return {**args, "p": parameters}
 
     def _outside_model(self, start_s_m: float, start_state: np.ndarray, kappa: np.ndarray,
                        emin: np.ndarray, emax: np.ndarray) -> Plan:

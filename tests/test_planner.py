@@ -417,3 +417,23 @@ def test_a_start_outside_the_particle_model_is_refused_without_a_solve(backend, 
     assert not plan_is_usable(plan)
     # the next plan from a start inside the model is solved as usual
     assert plan_is_usable(solve(planner, 34.0, np.array([0.0, 0.0, 400.0])))
+
+
+def test_fatrops_rescue_balanced_to_the_friction_term_converges_where_plain_fatrop_stalls():
+    """A plan that needs mu far above mu_hat (from a closed loop with plain IPOPT: 74 km/h,
+    the moose 3 m ahead at edge 1.3 m on a 0.004 1/m curve): c_mu (mu - mu_hat)^2 is 1e7
+    times the sum of w. fatrop stalls at its iteration limit in both attempts; with the
+    rescue's objective scaled down by that ratio (``rescue_balance``) it converges, to the
+    point where plain fatrop stalls (its objective and mu within 1e-3)."""
+    road = RoadKnowledge((0.0,), (0.004,), 2.5, -2.5)
+    moose = ObstacleKnowledge(17.0, 19.0, 1.3, 0.0, 0.0)
+    start = np.array([0.534, 0.119, 411.9])
+    balanced = solve(_planner_of("fatrop"), 14.0, start, road, moose)
+    plain_planner = MotionPlanner(P, SolverSettings(backend="fatrop", rescue_balance=False))
+    plain = solve(plain_planner, 14.0, start, road, moose)
+    assert plan_is_usable(balanced) and balanced.attempts >= 2, balanced.status
+    assert balanced.max_violation <= 1e-6
+    assert not plan_is_usable(plain) and plain.attempts == 2
+    assert balanced.objective == pytest.approx(plain.objective, rel=1e-3)
+    assert balanced.mu == pytest.approx(plain.mu, rel=1e-3)
+    assert balanced.mu > 5.0  # beyond any tyre: the friction refusal's case, not the car's
