@@ -233,7 +233,9 @@ class Plan:
     max_violation: float = 0.0
     """Largest violation of any constraint or bound at the returned iterate."""
     attempts: int = 1
-    """Solver runs it took (2: fatrop's rescue attempt; iterations and solve_s count both)."""
+    """Solver runs it took (2: fatrop's rescue attempt, 3: and its solve at its own scale,
+    ``SolverSettings.rescue_balance``; iterations and solve_s count them all; 0: not solved,
+    its start outside the particle model)."""
     start_state: np.ndarray = field(default_factory=lambda: np.zeros(N_X))
     emin: np.ndarray | None = None
     emax: np.ndarray | None = None
@@ -880,7 +882,9 @@ class MotionPlanner:
         excess = float(z[nlp.imu[0]]) + self._mu_offset - self.params.mu_hat
         friction_term = self.params.c_mu * excess ** 2
         w_sum = float(np.sum(z[nlp.ix[:, 2]]))
-        return 1.0 if friction_term <= w_sum else w_sum / friction_term
+        if not (math.isfinite(friction_term) and math.isfinite(w_sum)) or friction_term <= w_sum:
+            return 1.0  # a diverged attempt (not finite) leaves the scale as it was
+        return w_sum / friction_term
 
     @staticmethod
     def _with_factor(args: dict, objective_factor: float) -> dict:
