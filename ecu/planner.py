@@ -369,9 +369,10 @@ def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: fl
         av, a_perp, _ = plan.reference_at(s)
         de, dsig, dw = particle_rhs(params, (e, sigma, max(w, 1e-3)), (av, a_perp),
                                     kappa_of_s(s))
-        if w + ds * dw <= 0.0:  # it stops within this step: e, sigma barely move there
+        w_next = w + ds * dw
+        if w_next <= 0.0:  # it stops within this step: e, sigma barely move there
             return np.array([e, sigma, 0.0])
-        e, sigma, w = e + ds * de, sigma + ds * dsig, w + ds * dw
+        e, sigma, w = e + ds * de, sigma + ds * dsig, w_next
         s += ds
     return np.array([e, sigma, w])
 
@@ -846,11 +847,14 @@ class MotionPlanner:
                 # resolved at the small scale only to ~1e-2 in the sum of w: once more at its own
                 third = self._with_factor(args, objective_factor * own)
                 third["x0"] = np.clip(z, lbx, ubx)
-                result = self._attempt(nlp.solver, third, lbx, ubx, self._first_max_iter, nlp)
-                total_iterations, total_s = total_iterations + result[5], total_s + result[6]
+                (third_sol, third_z, third_status, third_success, third_violation,
+                 third_iterations, third_s) = self._attempt(
+                    nlp.solver, third, lbx, ubx, self._first_max_iter, nlp)
+                total_iterations, total_s = total_iterations + third_iterations, total_s + third_s
                 attempts = 3
-                if result[3]:
-                    sol, z, status, success, violation = result[:5]
+                if third_success:
+                    sol, z, status, success, violation = (
+                        third_sol, third_z, third_status, third_success, third_violation)
                     balance = own
             objective_factor *= balance
             iterations, solve_s = total_iterations, total_s
