@@ -685,3 +685,80 @@ def test_the_predictive_obstacle_reaches_the_planning_runs_only():
         not _settings(plain[1]).predictive_obstacle
     with pytest.raises(SweepSpecError, match=r"run.predictive_obstacle: expected true or false"):
         parse_spec({"base": "moving", "run": {"predictive_obstacle": "yes"}})
+
+
+# -- the time limit ---------------------------------------------------------------------------
+def test_the_time_limit_is_validated_and_is_not_part_of_a_run():
+    axes = {"initial_speed_kmh": [80.0]}
+    plain = grid_cases(parse_spec({"base": "straight", "axes": axes}))
+    limited = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                     "run": {"time_limit_s": 30}}))
+    assert plain[0].time_limit_s == 600.0 and limited[0].time_limit_s == 30.0
+    # how long a run may take is not what it is: --resume keeps the rows of either
+    assert limited[0].run_key == plain[0].run_key
+    for bad in (0, -5.0, "10 s", True, float("inf")):
+        with pytest.raises(SweepSpecError, match=r"run.time_limit_s: expected a wall time in "
+                                                 r"seconds > 0, got"):
+            parse_spec({"base": "straight", "run": {"time_limit_s": bad}})
+
+
+@pytest.mark.slow
+def test_a_run_past_its_time_limit_is_a_row_and_the_sweep_goes_on(tmp_path):
+    """A run that never returns (as fatrop's restoration phase once did) is stopped at the
+    spec's time limit by restarting its worker; the other runs, the one queued behind it on the
+    same worker too, finish as without it."""
+    import threading
+    from bus_tools.app.campaign.engine import run_sweep
+    from bus_tools.app.campaign.runner import run_case
+    spec = parse_spec({"base": "straight", "axes": {"initial_speed_kmh": [50.0, 55.0, 60.0,
+                                                                          65.0, 70.0]},
+                       "run": {"controller": ["aeb"], "time_limit_s": 4.0}}, source="t")
+
+    def never_ends_at_55(case):  # nested: pickled by value to the workers
+        if case.values["initial_speed_kmh"] == 55.0:
+            time.sleep(3600)
+        return run_case(case)
+
+    done = {}
+    sweep = threading.Thread(target=lambda: done.update(outcome=run_sweep(
+        spec, tmp_path / "o", workers=2, task=never_ends_at_55)), daemon=True)
+    sweep.start()
+    sweep.join(timeout=300)
+    assert not sweep.is_alive(), "the sweep did not end: the time limit stopped nothing"
+    rows = {r["initial_speed_kmh"]: r for r in done["outcome"].rows}
+    assert list(rows) == [50.0, 55.0, 60.0, 65.0, 70.0]  # every run, in the spec's order
+    stopped = rows.pop(55.0)
+    assert stopped["error"].startswith("TimeoutError: the run took more than "
+                                       "run.time_limit_s = 4 s") and not stopped["safe"]
+    assert stopped["wall_time_s"] > 4.0
+    for speed, row in rows.items():
+        assert row["error"] is None and row == {**run_case(grid_cases(spec)[
+            [50.0, 55.0, 60.0, 65.0, 70.0].index(speed)]), "wall_time_s": row["wall_time_s"]}
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["counts"]["aeb"]["errors"] == 1 and summary["counts"]["aeb"]["safe"] == 4
+    # resumed (with a longer limit), the timed-out run runs again; the other rows are kept
+    resumed = run_sweep(replace(spec, time_limit_s=60.0), tmp_path / "o", workers=1,
+                        resume=True)
+    assert resumed.reused == 4
+    assert [r["error"] for r in resumed.rows] == [None] * 5
+    assert resumed.rows[1] == {**run_case(grid_cases(spec)[1]),
+                               "wall_time_s": resumed.rows[1]["wall_time_s"]}
+
+
+def test_a_bus_run_past_its_time_limit_is_stopped_with_its_children(tmp_path):
+    """``moose-hil run`` starts the ECU and the plant as its children: the time limit stops
+    the whole process group, not the parent alone."""
+    from bus_tools.app.campaign.runner import _run_with_time_limit
+    child_pid = tmp_path / "child.pid"
+    argv = ["/bin/sh", "-c", f"sleep 600 & echo $! > {child_pid}; wait"]
+    with pytest.raises(TimeoutError, match=r"run.time_limit_s = 1 s"):
+        _run_with_time_limit(argv, dict(os.environ), 1.0)
+    pid = int(child_pid.read_text())
+    deadline = time.monotonic() + 10
+    while Path(f"/proc/{pid}").exists() and \
+            Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z":
+        assert time.monotonic() < deadline, "the run's child still runs"
+        time.sleep(0.05)
+    done = _run_with_time_limit(["/bin/sh", "-c", "echo out; echo err >&2; exit 3"],
+                                dict(os.environ), 10.0)
+    assert (done.returncode, done.stdout, done.stderr) == (3, "out\n", "err\n")

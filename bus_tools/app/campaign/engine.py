@@ -5,7 +5,9 @@ worker process per core; ``scheduler`` (or ``DASK_SCHEDULER_ADDRESS``) runs the 
 unchanged on an existing cluster. Each run is a task keyed by its ``run_key``, a pure function
 of its case, so its outcome does not depend on where or when it ran. A worker that dies takes
 its tasks with it and the scheduler runs them again elsewhere (``allowed-failures``); a run
-that kills every worker it lands on ends as a row with that error.
+that kills every worker it lands on ends as a row with that error. A run still going after the
+spec's ``time_limit_s`` is cancelled and its worker restarted (the only way to stop a solve
+that never returns): the run is a row with that error, and the worker's other runs go on.
 
 With ``[search]`` each cell of the other axes (and each controller) bisects its axis: first
 ``low`` and ``high`` together, then the middle of the safe and the unsafe value, snapped to
@@ -26,7 +28,8 @@ from typing import Callable
 from bus_tools.errors import MooseHilError
 from bus_tools.host.allocator import TRIM_THRESHOLD_ENV
 from .results import ResultStore, write_failures, write_summary
-from .runner import outcome, run_case
+from .runner import (BUS_RUN_KILL_GRACE_S, outcome, run_case, run_watched, runs_under_way,
+                     timed_out)
 from .spec import Case, SweepSpec, grid_cases, make_case
 
 log = logging.getLogger(__name__)
@@ -43,6 +46,15 @@ LOCAL_WORKER_CONFIG = {
     "distributed.worker.profile.enabled": False,
 }
 """The Dask settings of the local cluster's workers (docs/campaign.md, the engine's speed)."""
+TASK_KEY_PREFIX = "moose-hil-run-"
+"""A run's Dask task key: this and its ``run_key``."""
+WATCH_EVERY_S = 1.0
+"""How often the engine asks the workers how long their runs have been going."""
+WAIT_POLL_S = 0.02
+"""The engine's wait for the next finished run, between two looks at the time limit."""
+BUS_LIMIT_GRACE_S = BUS_RUN_KILL_GRACE_S + 10.0
+"""A bus run stops itself at its time limit (runner); the engine restarts its worker only if
+it is still going this much later."""
 SEARCH_STEPS_PER_CELL = 1000
 """Run positions of a search: cell * 1000 + probe (a bisection takes about log2 of its span
 in resolution steps, far fewer)."""
@@ -162,17 +174,59 @@ def dask_client(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
+def _stop_overdue(client, under_way: dict[str, tuple[Case, object]]
+                  ) -> dict[str, tuple[str, float]]:
+    """Cancel every run of ``under_way`` (run key -> case and future) past its time limit and
+    restart its worker; returns run key -> the error and the wall time of each run stopped."""
+    answers = client.run(runs_under_way, on_error="return")
+    stopped: dict[str, tuple[str, float]] = {}
+    for address, running in answers.items():
+        if isinstance(running, BaseException):  # a worker going away: nothing to stop there
+            continue
+        overdue = []
+        for key, elapsed_s in running.items():
+            if key not in under_way:  # a cancelled run still going: already stopped
+                continue
+            case = under_way[key][0]
+            limit_s = case.time_limit_s + (BUS_LIMIT_GRACE_S if case.mode == "bus" else 0.0)
+            if elapsed_s > limit_s:
+                overdue.append(key)
+                stopped[key] = (f"TimeoutError: the run took more than run.time_limit_s = "
+                                f"{case.time_limit_s:g} s ({elapsed_s:.1f} s) and was stopped "
+                                "by restarting its worker", elapsed_s)
+        if not overdue:
+            continue
+        for key in overdue:
+            under_way[key][1].cancel()
+        log.warning("run(s) %s on %s past the time limit: restarting the worker",
+                    ", ".join(overdue), address)
+        try:
+            client.restart_workers([address])
+        except Exception as exc:  # noqa: BLE001 - no nanny: the worker's process ends instead
+            log.warning("the worker %s cannot be restarted (%s): ending its process", address,
+                        exc)
+            client.run(os._exit, 1, workers=[address], on_error="ignore", wait=False)
+    return stopped
+
+
 def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
               scheduler: str | None = None, resume: bool = False,
               on_progress: Callable[[Progress], None] | None = None,
-              batch_size: int = 32) -> SweepOutcome:
-    """Run ``spec`` into ``out_dir``; see the module docstring."""
+              batch_size: int = 32,
+              task: Callable[[Case], dict] = run_case) -> SweepOutcome:
+    """Run ``spec`` into ``out_dir``; see the module docstring. ``task`` runs one case into
+    its row (what the workers call; tests give it runs that never end)."""
     out_dir = Path(out_dir)
     store = ResultStore(out_dir)
     if store.has_results() and not resume:
         raise SweepError(f"{str(out_dir)!r} already holds sweep results: expected --resume to "
                          "go on with them, or another --out")
-    reused = store.load() if resume else 0
+    if resume:
+        store.load()
+        # a run stopped at its time limit is run again, perhaps under a longer one
+        for key in [key for key, row in store.rows.items() if timed_out(row)]:
+            del store.rows[key]
+    reused = len(store.rows)
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     client, cluster = dask_client(scheduler, workers)
@@ -187,7 +241,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
         futures = as_completed()
         tally = {"safe": 0, "unsafe": 0, "errors": 0, "done": 0}
         last_flush = time.monotonic()
-        by_future: dict = {}
+        next_watch = time.monotonic() + WATCH_EVERY_S
+        under_way: dict[str, tuple[Case, object]] = {}  # run key -> its case and future
 
         def count(row: dict) -> None:
             tally["done"] += 1
@@ -209,8 +264,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 row = store.rows[key]
                 count(row)
                 return row
-            future = client.submit(run_case, case, key=f"moose-hil-run-{key}")
-            by_future[future.key] = case  # the runs under way
+            future = client.submit(run_watched, task, case, key=f"{TASK_KEY_PREFIX}{key}")
+            under_way[key] = (case, future)
             futures.add(future)
             return None
 
@@ -261,22 +316,9 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
         for bisection in bisections:
             for value in bisection.first_probes():
                 probe(bisection, value)
-        runs_started = time.perf_counter()
-        progress()
-        while ready or by_future:
-            while ready:
-                case, row = ready.pop(0)
-                advance(case, row)
-            if not by_future:
-                break
-            future = next(futures)
-            case = by_future.pop(future.key)
-            if future.status == "finished":
-                row = future.result()
-            else:  # the worker died on it more often than allowed, or it was cancelled
-                row = outcome(case, None, error=f"{type(future.exception()).__name__}: "
-                                                f"{future.exception()}")
-            future.release()
+
+        def finish(case: Case, row: dict) -> None:
+            nonlocal last_flush
             store.add(row)
             count(row)
             advance(case, row)
@@ -285,6 +327,36 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 store.flush()
                 last_flush = time.monotonic()
             progress()
+
+        runs_started = time.perf_counter()
+        progress()
+        while ready or under_way:
+            while ready:
+                case, row = ready.pop(0)
+                advance(case, row)
+            if not under_way:
+                break
+            if not futures.has_ready():
+                if time.monotonic() >= next_watch:
+                    for key, (error, elapsed_s) in _stop_overdue(client, under_way).items():
+                        case, _ = under_way.pop(key)
+                        finish(case, {**outcome(case, None, error=error),
+                                      "wall_time_s": elapsed_s})
+                    next_watch = time.monotonic() + WATCH_EVERY_S
+                time.sleep(WAIT_POLL_S)
+                continue
+            future = next(futures)
+            case, _ = under_way.pop(future.key.removeprefix(TASK_KEY_PREFIX), (None, None))
+            if case is None:  # stopped at its time limit: its row is written
+                future.release()
+                continue
+            if future.status == "finished":
+                row = future.result()
+            else:  # the worker died on it more often than allowed, or it was cancelled
+                row = outcome(case, None, error=f"{type(future.exception()).__name__}: "
+                                                f"{future.exception()}")
+            future.release()
+            finish(case, row)
         runs_s = time.perf_counter() - runs_started
     except KeyboardInterrupt:
         interrupted = True

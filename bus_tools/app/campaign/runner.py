@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -27,10 +28,13 @@ from .spec import LUMPED_FRICTION, Case
 
 log = logging.getLogger(__name__)
 
-BUS_RUN_TIMEOUT_S = 600.0
-"""A bus run that has not finished by then is stopped and reported as an error."""
+BUS_RUN_KILL_GRACE_S = 5.0
+"""A bus run past its time limit gets SIGTERM, then after this SIGKILL (its process group)."""
 RUNAWAY_PAST_EDGE_M = 2.0
 """A run that goes further than this past the road edge has run away."""
+
+_UNDER_WAY: dict[str, float] = {}
+"""This process's runs under way: run key -> ``time.monotonic()`` at their start."""
 
 _PLANNERS: OrderedDict = OrderedDict()
 _PLANNER_CACHE_SIZE = 4
@@ -142,6 +146,31 @@ def physics(case: Case) -> dict:
                 swerve_margin_on_curve(speed_kmh, distance, edge, friction, kappa))}
 
 
+def runs_under_way() -> dict[str, float]:
+    """This process's runs under way and how long each has been going, s (what the engine's
+    time limit asks every worker, ``Client.run``: it answers from the worker's event loop while
+    a run holds the task thread, as casadi's solvers release the GIL)."""
+    now = time.monotonic()
+    return {key: now - start for key, start in list(_UNDER_WAY.items())}
+
+
+def timed_out(row: dict) -> bool:
+    """Whether ``row`` is a run stopped at its time limit (the engine's or the bus run's own):
+    ``--resume`` runs it again, perhaps under a longer limit."""
+    error = row.get("error") or ""
+    return error.startswith("TimeoutError:") and "run.time_limit_s" in error
+
+
+def run_watched(task, case: Case) -> dict:
+    """``task(case)`` (``run_case``, or a test's) counted among ``runs_under_way`` while it
+    runs: what the engine submits."""
+    _UNDER_WAY[case.run_key] = time.monotonic()
+    try:
+        return task(case)
+    finally:
+        _UNDER_WAY.pop(case.run_key, None)
+
+
 def run_case(case: Case) -> dict:
     """Run ``case`` and return its result row (the columns of ``results.SCHEMA``)."""
     relax_trim_threshold()  # a worker of any cluster, preloaded or not (host.allocator)
@@ -187,8 +216,7 @@ def _run_on_bus(case: Case) -> dict:
                 "--mode", "lockstep", "--interface", "udp_multicast", *case.run_options(),
                 "--summary", str(summary_file)]
         env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
-        proc = subprocess.run(private_netns_command(argv), capture_output=True, text=True,
-                              timeout=BUS_RUN_TIMEOUT_S, env=env)
+        proc = _run_with_time_limit(private_netns_command(argv), env, case.time_limit_s)
         if not summary_file.exists():
             raise RuntimeError(f"the bus run wrote no summary (exit {proc.returncode}): "
                                f"{proc.stderr.strip()[-400:]}")
@@ -196,6 +224,30 @@ def _run_on_bus(case: Case) -> dict:
         if proc.returncode != 0:
             summary["end_reason"] = f"{summary.get('end_reason')} (exit {proc.returncode})"
         return summary
+
+
+def _run_with_time_limit(argv: list[str], env: dict, time_limit_s: float):
+    """``subprocess.run`` in a process group of its own, all of which is stopped at the time
+    limit: ``moose-hil run`` starts the ECU and the plant as its children, which a kill of the
+    parent alone would leave running."""
+    with subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          env=env, start_new_session=True) as proc:
+        try:
+            stdout, stderr = proc.communicate(timeout=time_limit_s)
+        except subprocess.TimeoutExpired:
+            for sig, wait_s in ((signal.SIGTERM, BUS_RUN_KILL_GRACE_S), (signal.SIGKILL, None)):
+                try:
+                    os.killpg(proc.pid, sig)
+                except ProcessLookupError:
+                    break
+                try:
+                    proc.communicate(timeout=wait_s)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            raise TimeoutError(f"the bus run took more than run.time_limit_s = "
+                               f"{time_limit_s:g} s and was stopped") from None
+    return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
 
 
 def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:

@@ -18,6 +18,7 @@ its expansion into cases (docs/campaign.md).
     [run]
     controller = ["paper", "aeb"]
     mode = "in-process"                        # or "bus"
+    time_limit_s = 600.0                       # a run still going then is stopped: an error row
 
 Every bad key or value is reported by name, all at once, in one ``SweepSpecError``.
 """
@@ -60,10 +61,13 @@ AXES: dict[str, str] = {
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
 RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "friction_excess",
-            "predictive_obstacle"}
+            "predictive_obstacle", "time_limit_s"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
 MAX_RUNS = 200_000
+TIME_LIMIT_S = 600.0
+"""A run's wall-time limit when the spec gives none (runs take seconds; a run still going
+after ten minutes is stuck, not slow)."""
 
 
 class SweepSpecError(MooseHilError, ValueError):
@@ -113,6 +117,9 @@ class SweepSpec:
     predictive_obstacle: bool = False
     """The planning runs (``paper``, ``robust``) plan with the obstacle edge where it will be
     (``ControllerSettings.predictive_obstacle``; the same runs for a standing obstacle)."""
+    time_limit_s: float = TIME_LIMIT_S
+    """A run still going after this wall time, s, is stopped and kept as a row with its error
+    (the engine restarts its worker; a bus run's processes are killed)."""
     search: Search | None = None
     """The boundary search, or None for the whole grid."""
     source: dict = field(default_factory=dict, compare=False)
@@ -148,6 +155,8 @@ class Case:
     None: not given, the controller's default)."""
     predictive_obstacle: bool = False
     """Plan with the obstacle edge where it will be (``--predictive-obstacle``)."""
+    time_limit_s: float = TIME_LIMIT_S
+    """The spec's ``time_limit_s``: how a run is run, not what it is (not in ``run_key``)."""
     search_cell: int = -1
     """The search cell (-1: a grid run)."""
     search_step: int = -1
@@ -303,6 +312,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
     raw_run = data.get("run", {})
     controllers: tuple[str, ...] = ("paper",)
     mode, backend, faults, friction_excess = "in-process", "ipopt", None, None
+    time_limit_s = TIME_LIMIT_S
     if not isinstance(raw_run, dict):
         errors.append(f"{source}: run: expected a table [run], got {raw_run!r}")
         raw_run = {}
@@ -364,6 +374,13 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
                           f"(paper, robust), and run.controller is {list(controllers)}")
         elif friction_excess != "off":
             friction_excess = float(friction_excess)
+    if "time_limit_s" in raw_run:
+        raw = raw_run["time_limit_s"]
+        if not _is_number(raw) or raw <= 0:
+            errors.append(f"{source}: run.time_limit_s: expected a wall time in seconds > 0, "
+                          f"got {raw!r}")
+        else:
+            time_limit_s = float(raw)
 
     if base_scenario is not None and base_scenario.obstacle is None:
         for key in [*axes, *([search.axis] if search else [])]:
@@ -374,7 +391,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
     spec = SweepSpec(name=name, base=base, base_scenario=base_scenario, seed=seed, axes=axes,
                      controllers=controllers, mode=mode, planner_backend=backend, faults=faults,
                      friction_excess=friction_excess, predictive_obstacle=predictive,
-                     search=search, source=data)
+                     time_limit_s=time_limit_s, search=search, source=data)
     count = len(spec.cells()) * len(controllers)
     if count > MAX_RUNS:
         raise SweepSpecError(f"invalid sweep:\n  {source}: {count} cells x controllers, "
@@ -461,7 +478,8 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
                 mu_hat=mu_hat_for(values), planner_backend=spec.planner_backend,
                 faults=spec.faults, search_cell=search_cell, search_step=search_step,
                 friction_excess=spec.friction_excess if controller != "aeb" else None,
-                predictive_obstacle=spec.predictive_obstacle and controller != "aeb")
+                predictive_obstacle=spec.predictive_obstacle and controller != "aeb",
+                time_limit_s=spec.time_limit_s)
 
 
 def grid_cases(spec: SweepSpec) -> list[Case]:
