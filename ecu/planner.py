@@ -351,6 +351,12 @@ def braking_plan(start_s_m: float, speed_mps: float, params: PlannerParams, plan
                 iterations=0, solve_s=0.0)
 
 
+def outside_particle_model(state: np.ndarray) -> bool:
+    """Whether [e, sigma, w] is outside the particle model (8): |sigma| >= pi/2, where tan
+    sigma and 1 / cos sigma are undefined, or a value that is not finite."""
+    return not np.all(np.isfinite(state)) or abs(float(state[1])) >= math.pi / 2
+
+
 def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: float,
                         state_now: np.ndarray, s_target: float, step_m: float = 0.1
                         ) -> np.ndarray:
@@ -741,11 +747,11 @@ class MotionPlanner:
                           emax: np.ndarray) -> float:
         """How far the start puts e outside (12c): at node 0, or at node 1, which forward Euler
         (12b) fixes from the start alone, e_1 = e_0 + ds (1 - kappa_0 e_0) tan(sigma_0). A
-        positive value: (12) has no solution, whatever mu. inf: |sigma_0| >= pi/2, where the
-        particle model (8) is undefined."""
-        e0, sigma0 = float(start_state[0]), float(start_state[1])
-        if abs(sigma0) >= math.pi / 2:
+        positive value: (12) has no solution, whatever mu. inf: a start outside the particle
+        model (``outside_particle_model``)."""
+        if outside_particle_model(start_state):
             return math.inf
+        e0, sigma0 = float(start_state[0]), float(start_state[1])
         e1 = e0 + self.params.ds_m * (1.0 - float(kappa[0]) * e0) * math.tan(sigma0)
         return max(0.0, float(emin[0]) - e0, e0 - float(emax[0]), float(emin[1]) - e1,
                    e1 - float(emax[1]))
@@ -760,7 +766,7 @@ class MotionPlanner:
         ``best_effort`` True/False chooses the problem regardless of the start."""
         p = self.params
         start_state = np.asarray(start_state, dtype=float).copy()
-        if not np.all(np.isfinite(start_state)) or abs(float(start_state[1])) >= math.pi / 2:
+        if outside_particle_model(start_state):
             return self._outside_model(start_s_m, start_state, kappa, emin, emax)
         start_state[2] = max(start_state[2], p.w_min_m2ps2)
         if best_effort is None:

@@ -179,6 +179,8 @@ def test_the_start_violation_counts_node_0_and_the_node_1_that_euler_fixes():
     assert planner.start_violation_m(np.array([-2.7, 0.0, 400.0]), kappa, emin, emax) == \
         pytest.approx(0.2)
     assert planner.start_violation_m(np.array([0.0, 1.6, 400.0]), kappa, emin, emax) == np.inf
+    assert planner.start_violation_m(np.array([math.nan, 0.0, 400.0]), kappa, emin, emax) == \
+        np.inf  # max() over a NaN would have answered by the order of its arguments
 
 
 @pytest.mark.parametrize("backend", ["ipopt", "ipopt-tuned", "fatrop"])
@@ -400,12 +402,13 @@ def _planner_of(backend: str) -> MotionPlanner:
 @pytest.mark.parametrize("backend", ["ipopt", "fatrop"])
 @pytest.mark.parametrize("start", [[0.81, -181.29, 55.9], [0.0, math.pi / 2, 400.0],
                                    [0.0, 0.0, math.nan]])
-def test_a_start_outside_the_particle_model_is_refused_without_a_solve(backend, start):
+def test_a_start_outside_the_particle_model_is_refused_without_a_solve(planner, backend,
+                                                                       start):
     """|sigma| >= pi/2 (tan sigma, 1 / cos sigma in (8)) or a value that is not finite: a
     failed plan, no solver called. fatrop 1.1.8 never returned from the first start (its
     restoration phase failed, then it looped at full CPU): the solve runs on a thread here,
     so that a regression fails the test instead of hanging the suite."""
-    planner = _planner_of(backend)
+    planner = planner if backend == "ipopt" else _planner_of(backend)
     result = []
     worker = threading.Thread(
         target=lambda: result.append(solve(planner, 32.0, np.array(start))), daemon=True)
