@@ -295,13 +295,18 @@ class Controller:
         if activation is None or activation.outcome is Outcome.WAIT:
             return  # not ready at its start: the previous plan stays in use (the paper)
         solve, self._solve = self._solve, None
-        if activation.outcome is Outcome.MISSED:
-            # still not ready at the next start: given up, the previous plan stays in use; a
-            # plan that comes in later still warm-starts the next
+        wait_s = self.settings.execution.overlapped_wait_s
+        if activation.outcome is Outcome.MISSED or not solve.wait(wait_s):
+            # with a deadline: still not ready at the next start; overlapped: a solve that
+            # does not return (ExecutionSettings.overlapped_wait_s). Given up, the previous
+            # plan stays in use; a plan that comes in later still warm-starts the next
+            if activation.outcome is not Outcome.MISSED:
+                log.warning("the plan from s=%.1f m is not solved after %.0f s: given up",
+                            activation.slot.start_s_m, wait_s)
             solve.when_done(self._late_done)
             self._record(activation.slot, None, missed=True, used=False)
             return
-        plan = solve.result()  # overlapped: waits, as if solved at the trigger
+        plan = solve.result()  # overlapped: waited for, as if solved at the trigger
         usable = plan_is_usable(plan)
         missed = activation.slot.missed(plan.solve_s, late=activation.outcome is Outcome.LATE)
         self._last_solved = plan if usable else self._last_solved

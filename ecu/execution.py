@@ -39,6 +39,10 @@ CLOSE_TIMEOUT_S = 10.0
 """How long ``SolveExecution.close`` waits for a planner process's last solve before it
 terminates the process (a plan takes milliseconds; the longest measured, 402 iterations,
 well under a second)."""
+OVERLAPPED_WAIT_S = 60.0
+"""``ExecutionSettings.overlapped_wait_s`` by default: far above any solve measured (the
+longest, 402 iterations, well under a second; plain IPOPT at its iteration limit a few
+seconds), so that it never changes a run's plans, only ends a wait that would not end."""
 
 WORKERS = ("thread", "process")
 
@@ -70,6 +74,11 @@ class ExecutionSettings:
     bus): a trigger then does not delay that tick's command. The same plans either way (a plan
     starts 2 m later); only the hand-over to braking near standstill, decided at a trigger,
     takes effect one step later. False: the trigger runs inside ``Controller.step``."""
+    overlapped_wait_s: float = OVERLAPPED_WAIT_S
+    """``overlapped``: how long the controller waits at a plan's start for its solve, s. A
+    solve still running then is given up as missed, as with a deadline (the previous plan
+    stays in use, no plan is triggered while the worker is busy): a solve that never returns
+    must not hold the ECU, and the plant it steps in lockstep, for good."""
     worker_nice: int = 0
     """Nice value of the planner's worker thread or process (the loop itself runs SCHED_FIFO
     or at a negative nice where permitted; a positive value here starves the planner whenever
@@ -83,6 +92,9 @@ class ExecutionSettings:
                              f"{', '.join(m.value for m in ExecutionMode)}") from None
         if self.worker not in WORKERS:
             raise ValueError(f"planner worker {self.worker!r}: expected 'thread' or 'process'")
+        if not self.overlapped_wait_s > 0:
+            raise ValueError(f"overlapped_wait_s {self.overlapped_wait_s!r}: expected a time "
+                             "in seconds > 0")
 
     @property
     def uses_worker(self) -> bool:
@@ -160,6 +172,13 @@ class Solve:
     def result(self) -> Plan:
         """The plan, waiting for the worker if it still solves."""
         return self._plan if self._future is None else self._future.result()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the solve; whether it is done."""
+        if self._future is None:
+            return True
+        done, _ = concurrent.futures.wait([self._future], timeout=timeout_s)
+        return bool(done)
 
     def when_done(self, callback: Callable[[Plan], None]) -> None:
         """Call ``callback`` with the plan once solved (a failed solve is only logged)."""
