@@ -24,6 +24,8 @@ import concurrent.futures
 import enum
 import logging
 import os
+import queue
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -125,6 +127,54 @@ def _planner_thread_init(nice: int) -> None:
     normal_priority(nice)
 
 
+class _DaemonThreadExecutor(concurrent.futures.Executor):
+    """One daemon thread that runs the calls submitted, in order. ``ThreadPoolExecutor``'s
+    threads are joined at the interpreter's exit, so that a solve that never returns would
+    keep the ECU from exiting; a daemon thread is left behind instead."""
+
+    def __init__(self, name: str, initializer: Callable[..., None], initargs: tuple) -> None:
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._work, args=(initializer, initargs),
+                                        name=name, daemon=True)
+        self._thread.start()
+
+    def _work(self, initializer: Callable[..., None], initargs: tuple) -> None:
+        try:
+            initializer(*initargs)
+            broken = None
+        except Exception as exc:  # noqa: BLE001 - every call then fails with it
+            log.exception("the planner thread's start failed")
+            broken = exc
+        while (call := self._calls.get()) is not None:
+            future, fn, args, kwargs = call
+            if not future.set_running_or_notify_cancel():
+                continue
+            if broken is not None:
+                future.set_exception(RuntimeError(f"the planner thread's start failed: "
+                                                  f"{broken}"))
+                continue
+            try:
+                future.set_result(fn(*args, **kwargs))
+            except BaseException as exc:  # noqa: BLE001 - the caller's future carries it
+                future.set_exception(exc)
+
+    def submit(self, fn, /, *args, **kwargs) -> concurrent.futures.Future:
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        self._calls.put((future, fn, args, kwargs))
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if cancel_futures:
+            try:
+                while (call := self._calls.get_nowait()) is not None:
+                    call[0].cancel()
+            except queue.Empty:
+                pass
+        self._calls.put(None)
+        if wait:
+            self._thread.join()
+
+
 _PROCESS_PLANNER: MotionPlanner | None = None
 """In a planner process (and only there): its planner, built by ``_planner_process_init``."""
 
@@ -222,9 +272,8 @@ class SolveExecution:
                     timeout=PLANNER_PROCESS_START_TIMEOUT_S):
                 raise RuntimeError("the planner process did not build its planner")
         elif settings.uses_worker:
-            self._executor = concurrent.futures.ThreadPoolExecutor(
-                1, thread_name_prefix="planner", initializer=_planner_thread_init,
-                initargs=(settings.worker_nice,))
+            self._executor = _DaemonThreadExecutor("planner", _planner_thread_init,
+                                                   (settings.worker_nice,))
             self._executor.submit(lambda: None).result()  # the thread exists before the clock
 
     @property
@@ -253,19 +302,26 @@ class SolveExecution:
                                              previous=previous))
 
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
-        """Stop the worker. A solve still running is waited for up to ``timeout_s``; a planner
-        process still solving after that is terminated, so that a solve that never returns
-        (fatrop 1.1.8 once looped for good: docs/controller.md, the solver back ends) cannot
-        hold the ECU at exit. A worker thread cannot be stopped: it is waited for."""
+        """Stop the worker. A solve still running is waited for up to ``timeout_s``, so that a
+        solve that never returns (fatrop 1.1.8 once looped for good: docs/controller.md, the
+        solver back ends) cannot hold the ECU at exit: a planner process still solving after
+        that is terminated; a worker thread, which cannot be stopped, is left behind (a daemon
+        thread: it does not hold the exit either)."""
         if self._executor is None:
             return
-        if self._last_future is not None and self.settings.in_planner_process:
+        if self._last_future is not None:
             try:
                 self._last_future.result(timeout=timeout_s)
             except concurrent.futures.TimeoutError:
-                log.warning("the planner process still solves after %.1f s: terminated",
-                            timeout_s)
-                self._terminate_planner_process()
+                if self.settings.in_planner_process:
+                    log.warning("the planner process still solves after %.1f s: terminated",
+                                timeout_s)
+                    self._terminate_planner_process()
+                else:
+                    log.warning("the planner thread still solves after %.1f s: left behind",
+                                timeout_s)
+                    self._executor.shutdown(wait=False, cancel_futures=True)
+                    return
             except Exception:  # noqa: BLE001 - its outcome no longer matters, only the exit
                 log.debug("the last solve failed while closing", exc_info=True)
         self._executor.shutdown(wait=True, cancel_futures=True)

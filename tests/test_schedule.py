@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -402,3 +403,53 @@ def test_closing_terminates_a_planner_process_whose_solve_never_returns(planner)
     execution.close(timeout_s=1.0)
     assert time.monotonic() - started < 60.0
     assert not processes[0].is_alive()
+
+
+def test_a_planner_thread_whose_solve_never_returns_holds_neither_close_nor_the_exit(tmp_path):
+    """A worker thread cannot be stopped: ``close`` leaves it behind after its timeout, and
+    the ECU's process still exits (ThreadPoolExecutor's threads were joined at exit, so such
+    a solve kept the process alive for good). In a process of its own, which must end."""
+    import subprocess
+    import sys
+    script = tmp_path / "stuck.py"
+    script.write_text(
+        "import threading, time\n"
+        "from types import SimpleNamespace\n"
+        "from ecu.execution import ExecutionMode, ExecutionSettings, SolveExecution\n"
+        "planner = SimpleNamespace(solve=lambda *args: time.sleep(3600))\n"
+        "execution = SolveExecution(ExecutionSettings(ExecutionMode.OVERLAPPED), planner,\n"
+        "                           None, None)\n"
+        "solve = execution.solve(0.0, None, None, None, None, None)\n"
+        "assert not solve.wait(0.2) and execution.busy()\n"
+        "later = execution.solve(2.0, None, None, None, None, None)  # queued behind it\n"
+        "started = time.monotonic()\n"
+        "execution.close(timeout_s=0.5)\n"
+        "assert time.monotonic() - started < 30.0\n"
+        "assert later._future.cancelled()\n"
+        "print('closed', [t.daemon for t in threading.enumerate() if t.name == 'planner'])\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "closed [True]"
+    assert "the planner thread still solves after 0.5 s: left behind" in done.stderr
+
+
+def test_the_planner_thread_runs_calls_in_order_and_reports_their_errors():
+    from ecu.execution import _DaemonThreadExecutor
+    started = []
+    executor = _DaemonThreadExecutor("planner-test", started.append, ("up",))
+    try:
+        futures = [executor.submit(lambda k=k: (started.append(k), k * k)[1]) for k in range(5)]
+        assert [f.result(timeout=10) for f in futures] == [0, 1, 4, 9, 16]
+        assert started == ["up", 0, 1, 2, 3, 4]
+        with pytest.raises(ZeroDivisionError):
+            executor.submit(lambda: 1 / 0).result(timeout=10)
+    finally:
+        executor.shutdown(wait=True)
+    assert not executor._thread.is_alive()
+    broken = _DaemonThreadExecutor("planner-test", lambda: 1 / 0, ())
+    try:
+        with pytest.raises(RuntimeError, match="the planner thread's start failed"):
+            broken.submit(lambda: 1).result(timeout=10)
+    finally:
+        broken.shutdown(wait=True)
