@@ -261,17 +261,24 @@ def test_a_plan_not_ready_at_its_start_is_missed_with_a_deadline(planner):
         execution.close()
 
 
-def test_the_controller_keeps_the_previous_plan_while_a_plan_is_late(planner):
-    """The controller with a deadline, on samples of a car at a constant 24 m/s: plan 1 is
-    ready in time and active from its start; plan 2 never comes in time: plan 1 stays in use
-    while the car drives to plan 2's start and on, plan 2 is recorded as late, and once the
-    solver is free the next plan skips the start the car has passed."""
+@pytest.mark.parametrize("execution", [
+    ExecutionSettings(ExecutionMode.DEADLINE),
+    ExecutionSettings(ExecutionMode.OVERLAPPED, overlapped_wait_s=0.2)],
+    ids=lambda execution: execution.mode.value)
+def test_the_controller_keeps_the_previous_plan_while_a_plan_is_late(planner, execution):
+    """The controller on samples of a car at a constant 24 m/s: plan 1 is ready in time and
+    active from its start; plan 2's solve does not return until the car is at 6.5 m. With a
+    deadline it is given up at plan 3's start; overlapped (lockstep over a bus), where the
+    controller waits at a plan's start, it is given up after ``overlapped_wait_s``, so that a
+    solve that never returns cannot hold the ECU. Either way plan 1 stays in use while the car
+    drives on, plan 2 is recorded as late, no plan is triggered while the worker is busy, and
+    once it is free the next plan skips the start the car has passed."""
     from ecu.constraints import ObstacleKnowledge, RoadKnowledge
     from ecu.controller import Controller, ControllerSettings
     from ecu.follower import Measurement
     gated = _GatedPlanner(planner, free=1)
-    controller = Controller(ControllerSettings(
-        safety_net=False, execution=ExecutionSettings(ExecutionMode.DEADLINE)), planner=gated)
+    controller = Controller(ControllerSettings(safety_net=False, execution=execution),
+                            planner=gated)
     controller.set_road(RoadKnowledge((0.0,), (0.0,), 2.5, -2.5))
     controller.set_obstacle(ObstacleKnowledge(20.0, 22.0, 1.3, 0.0, 0.0))
     meas = Measurement(dpsi=0.0, vx=24.0, vy=0.0, r=0.0, delta=0.0, vx_dot=0.0, vy_dot=0.0,
@@ -301,44 +308,7 @@ def test_the_controller_keeps_the_previous_plan_while_a_plan_is_late(planner):
     assert controller.active.start_s_m == 8.0
 
 
-def test_overlapped_a_solve_that_does_not_return_is_given_up_and_the_ecu_goes_on(planner):
-    """Overlapped (lockstep over a bus): the controller waits at a plan's start for its solve,
-    but not for good. Plan 2's solve does not return: after ``overlapped_wait_s`` it is given
-    up as missed, plan 1 stays in use, no plan is triggered while the worker is busy, and once
-    the solve is back the plans go on from the next start the car has not passed."""
-    from ecu.constraints import ObstacleKnowledge, RoadKnowledge
-    from ecu.controller import Controller, ControllerSettings
-    from ecu.follower import Measurement
-    gated = _GatedPlanner(planner, free=1)
-    controller = Controller(ControllerSettings(
-        safety_net=False, execution=ExecutionSettings(ExecutionMode.OVERLAPPED,
-                                                      overlapped_wait_s=0.2)), planner=gated)
-    controller.set_road(RoadKnowledge((0.0,), (0.0,), 2.5, -2.5))
-    controller.set_obstacle(ObstacleKnowledge(20.0, 22.0, 1.3, 0.0, 0.0))
-    meas = Measurement(dpsi=0.0, vx=24.0, vy=0.0, r=0.0, delta=0.0, vx_dot=0.0, vy_dot=0.0,
-                       alpha=(0.0,) * 4, fz=(4000.0,) * 4)
-    active_while_stuck = set()
-    try:
-        for k in range(400):  # 9.6 m
-            s = k * 0.024
-            if s >= 6.5:
-                gated.gate.set()
-                while controller.solves.busy():  # the stuck solve returns
-                    threading.Event().wait(0.001)
-            controller.step(k * STEP_NS, s, 0.0, meas, 1e-3)
-            controller.after_output()
-            if 4.0 <= s < 6.5:
-                active_while_stuck.add(controller.active.plan_id)
-    finally:
-        gated.gate.set()
-        controller.close()
-    first, stuck, skipped, third = controller.records[:4]
-    assert first.start_s_m == 2.0 and first.used
-    assert active_while_stuck == {first.plan_id}
-    assert (stuck.start_s_m, stuck.status, stuck.missed, stuck.used) == (4.0, "late", True,
-                                                                          False)
-    assert (skipped.start_s_m, skipped.status) == (6.0, "skipped_solver_busy")
-    assert third.start_s_m == 8.0 and third.used and controller.active.start_s_m == 8.0
+def test_the_overlapped_wait_is_a_time():
     with pytest.raises(ValueError, match="overlapped_wait_s 0: expected a time"):
         ExecutionSettings(ExecutionMode.OVERLAPPED, overlapped_wait_s=0)
 
