@@ -735,7 +735,8 @@ def test_a_run_past_its_time_limit_is_a_row_and_the_sweep_goes_on(tmp_path):
         assert row["error"] is None and row == {**run_case(grid_cases(spec)[
             [50.0, 55.0, 60.0, 65.0, 70.0].index(speed)]), "wall_time_s": row["wall_time_s"]}
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
-    assert summary["counts"]["aeb"]["errors"] == 1 and summary["counts"]["aeb"]["safe"] == 4
+    assert summary["counts"]["aeb"]["errors"] == summary["counts"]["aeb"]["timed_out"] == 1
+    assert summary["counts"]["aeb"]["safe"] == 4
     # resumed (with a longer limit), the timed-out run runs again; the other rows are kept
     resumed = run_sweep(replace(spec, time_limit_s=60.0), tmp_path / "o", workers=1,
                         resume=True)

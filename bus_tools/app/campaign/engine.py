@@ -27,9 +27,8 @@ from typing import Callable
 
 from bus_tools.errors import MooseHilError
 from bus_tools.host.allocator import TRIM_THRESHOLD_ENV
-from .results import ResultStore, write_failures, write_summary
-from .runner import (BUS_RUN_KILL_GRACE_S, outcome, run_case, run_watched, runs_under_way,
-                     timed_out)
+from .results import ResultStore, timed_out, write_failures, write_summary
+from .runner import BUS_RUN_KILL_GRACE_S, outcome, run_case, run_watched, runs_under_way
 from .spec import Case, SweepSpec, grid_cases, make_case
 
 log = logging.getLogger(__name__)

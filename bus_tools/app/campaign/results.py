@@ -168,6 +168,13 @@ def versions() -> dict[str, str]:
     return out
 
 
+def timed_out(row: dict) -> bool:
+    """Whether ``row`` is a run stopped at its time limit (the engine's or the bus run's own):
+    ``--resume`` runs it again, perhaps under a longer limit."""
+    error = row.get("error") or ""
+    return error.startswith("TimeoutError:") and "run.time_limit_s" in error
+
+
 def counts_by_controller(rows: list[dict]) -> dict[str, dict[str, int]]:
     out: dict[str, Counter] = {}
     for row in rows:
@@ -175,12 +182,14 @@ def counts_by_controller(rows: list[dict]) -> dict[str, dict[str, int]]:
         c["runs"] += 1
         if row["error"] is not None:
             c["errors"] += 1
+            c["timed_out"] += timed_out(row)
             continue
         c["safe" if row["safe"] else "unsafe"] += 1
         c["collision"] += bool(row["collision"])
         c["off_road"] += bool(row["off_road"])
         c["runaway"] += bool(row["runaway"])
-    keys = ("runs", "safe", "unsafe", "errors", "collision", "off_road", "runaway")
+    keys = ("runs", "safe", "unsafe", "errors", "timed_out", "collision", "off_road",
+            "runaway")
     return {name: {k: int(c.get(k, 0)) for k in keys} for name, c in out.items()}
 
 

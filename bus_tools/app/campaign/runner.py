@@ -154,13 +154,6 @@ def runs_under_way() -> dict[str, float]:
     return {key: now - start for key, start in list(_UNDER_WAY.items())}
 
 
-def timed_out(row: dict) -> bool:
-    """Whether ``row`` is a run stopped at its time limit (the engine's or the bus run's own):
-    ``--resume`` runs it again, perhaps under a longer limit."""
-    error = row.get("error") or ""
-    return error.startswith("TimeoutError:") and "run.time_limit_s" in error
-
-
 def run_watched(task, case: Case) -> dict:
     """``task(case)`` (``run_case``, or a test's) counted among ``runs_under_way`` while it
     runs: what the engine submits."""

@@ -62,7 +62,8 @@ def cmd_sweep(args) -> int:
         for controller, c in s["counts"].items():
             print(f"  {controller:8s} safe {c['safe']}, unsafe {c['unsafe']} (collision "
                   f"{c['collision']}, off road {c['off_road']}, runaway {c['runaway']}), "
-                  f"errors {c['errors']}")
+                  f"errors {c['errors']}"
+                  + (f" ({c['timed_out']} past run.time_limit_s)" if c["timed_out"] else ""))
             g = s["goals"][controller]
             aeb = g["unsafe_where_aeb_safe"]
             print(f"  {'':8s} unsafe with twice the room {g['unsafe_twice_the_room']} of "
