@@ -746,6 +746,33 @@ def test_a_run_past_its_time_limit_is_a_row_and_the_sweep_goes_on(tmp_path):
                                "wall_time_s": resumed.rows[1]["wall_time_s"]}
 
 
+@pytest.mark.slow
+def test_on_a_cluster_without_nannies_a_run_past_its_limit_ends_its_worker(tmp_path,
+                                                                           dask_cluster):
+    """``dask worker --no-nanny`` cannot be restarted: the worker whose run is past its limit
+    ends instead, and the other worker finishes the sweep."""
+    from bus_tools.app.campaign.engine import run_sweep
+    from bus_tools.app.campaign.runner import run_case
+    address, procs = dask_cluster
+    spec = parse_spec({"base": "straight", "axes": {"initial_speed_kmh": [50.0, 55.0, 60.0]},
+                       "run": {"controller": ["aeb"], "time_limit_s": 4.0}}, source="t")
+
+    def never_ends_at_55(case):  # nested: pickled by value to the workers
+        if case.values["initial_speed_kmh"] == 55.0:
+            time.sleep(3600)
+        return run_case(case)
+
+    rows = run_sweep(spec, tmp_path / "o", scheduler=address, task=never_ends_at_55).rows
+    assert [r["error"] is None for r in rows] == [True, False, True]
+    assert rows[1]["error"].endswith("was stopped by ending its worker (it had no nanny to "
+                                     "restart it)")
+    deadline = time.monotonic() + 30
+    while all(proc.poll() is None for proc in procs[1:]):
+        assert time.monotonic() < deadline, "no worker ended"
+        time.sleep(0.1)
+    assert sum(proc.poll() is None for proc in procs[1:]) == 1
+
+
 def test_a_bus_run_past_its_time_limit_is_stopped_with_its_children(tmp_path):
     """``moose-hil run`` starts the ECU and the plant as its children: the time limit stops
     the whole process group, not the parent alone."""

@@ -173,38 +173,48 @@ def dask_client(scheduler: str | None, workers: int | None):
     return Client(cluster), cluster
 
 
+def _end_worker_process() -> None:
+    """Run on a worker without a nanny whose run is past its time limit: its process ends (its
+    task thread cannot be stopped; a nanny would have restarted it)."""
+    os._exit(1)
+
+
 def _stop_overdue(client, under_way: dict[str, tuple[Case, object]]
                   ) -> dict[str, tuple[str, float]]:
     """Cancel every run of ``under_way`` (run key -> case and future) past its time limit and
-    restart its worker; returns run key -> the error and the wall time of each run stopped."""
+    restart its worker (end it, without a nanny); returns run key -> the error and the wall
+    time of each run stopped."""
     answers = client.run(runs_under_way, on_error="return")
     stopped: dict[str, tuple[str, float]] = {}
     for address, running in answers.items():
         if isinstance(running, BaseException):  # a worker going away: nothing to stop there
             continue
-        overdue = []
+        overdue = {}
         for key, elapsed_s in running.items():
             if key not in under_way:  # a cancelled run still going: already stopped
                 continue
             case = under_way[key][0]
             limit_s = case.time_limit_s + (BUS_LIMIT_GRACE_S if case.mode == "bus" else 0.0)
             if elapsed_s > limit_s:
-                overdue.append(key)
-                stopped[key] = (f"TimeoutError: the run took more than run.time_limit_s = "
-                                f"{case.time_limit_s:g} s ({elapsed_s:.1f} s) and was stopped "
-                                "by restarting its worker", elapsed_s)
+                overdue[key] = (case, elapsed_s)
         if not overdue:
             continue
         for key in overdue:
             under_way[key][1].cancel()
         log.warning("run(s) %s on %s past the time limit: restarting the worker",
                     ", ".join(overdue), address)
+        how = "by restarting its worker"
         try:
             client.restart_workers([address])
         except Exception as exc:  # noqa: BLE001 - no nanny: the worker's process ends instead
             log.warning("the worker %s cannot be restarted (%s): ending its process", address,
                         exc)
-            client.run(os._exit, 1, workers=[address], on_error="ignore", wait=False)
+            client.run(_end_worker_process, workers=[address], on_error="return")
+            how = "by ending its worker (it had no nanny to restart it)"
+        for key, (case, elapsed_s) in overdue.items():
+            stopped[key] = (f"TimeoutError: the run took more than run.time_limit_s = "
+                            f"{case.time_limit_s:g} s ({elapsed_s:.1f} s) and was stopped "
+                            f"{how}", elapsed_s)
     return stopped
 
 
