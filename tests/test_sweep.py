@@ -705,8 +705,7 @@ def test_the_time_limit_is_validated_and_is_not_part_of_a_run():
 @pytest.mark.slow
 def test_a_run_past_its_time_limit_is_a_row_and_the_sweep_goes_on(tmp_path):
     """A run that never returns (as fatrop's restoration phase once did) is stopped at the
-    spec's time limit by restarting its worker; the other runs, the one queued behind it on the
-    same worker too, finish as without it."""
+    spec's time limit by restarting its worker; the other runs finish as without it."""
     import threading
     from bus_tools.app.campaign.engine import run_sweep
     from bus_tools.app.campaign.runner import run_case
