@@ -27,7 +27,7 @@ from typing import Callable
 
 from bus_tools.errors import MooseHilError
 from bus_tools.host.allocator import TRIM_THRESHOLD_ENV
-from .results import ResultStore, timed_out, write_failures, write_summary
+from .results import TIME_LIMIT_NAME, ResultStore, timed_out, write_failures, write_summary
 from .runner import BUS_RUN_KILL_GRACE_S, outcome, run_case, run_watched, runs_under_way
 from .spec import Case, SweepSpec, grid_cases, make_case
 
@@ -212,7 +212,7 @@ def _stop_overdue(client, under_way: dict[str, tuple[Case, object]]
             client.run(_end_worker_process, workers=[address], on_error="return")
             how = "by ending its worker (it had no nanny to restart it)"
         for key, (case, elapsed_s) in overdue.items():
-            stopped[key] = (f"TimeoutError: the run took more than run.time_limit_s = "
+            stopped[key] = (f"TimeoutError: the run took more than {TIME_LIMIT_NAME} = "
                             f"{case.time_limit_s:g} s ({elapsed_s:.1f} s) and was stopped "
                             f"{how}", elapsed_s)
     return stopped

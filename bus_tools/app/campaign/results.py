@@ -168,11 +168,16 @@ def versions() -> dict[str, str]:
     return out
 
 
+TIME_LIMIT_NAME = "run.time_limit_s"
+"""Named in the error of every run stopped at its time limit, by the engine or by the bus run
+itself: what ``timed_out`` looks for."""
+
+
 def timed_out(row: dict) -> bool:
     """Whether ``row`` is a run stopped at its time limit (the engine's or the bus run's own):
     ``--resume`` runs it again, perhaps under a longer limit."""
     error = row.get("error") or ""
-    return error.startswith("TimeoutError:") and "run.time_limit_s" in error
+    return error.startswith("TimeoutError:") and TIME_LIMIT_NAME in error
 
 
 def counts_by_controller(rows: list[dict]) -> dict[str, dict[str, int]]:

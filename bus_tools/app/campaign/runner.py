@@ -24,6 +24,7 @@ from pathlib import Path
 from bus_tools.host.allocator import relax_trim_threshold
 from plant.params import GRAVITY_MPS2
 
+from .results import TIME_LIMIT_NAME
 from .spec import LUMPED_FRICTION, Case
 
 log = logging.getLogger(__name__)
@@ -238,7 +239,7 @@ def _run_with_time_limit(argv: list[str], env: dict, time_limit_s: float):
                     break
                 except subprocess.TimeoutExpired:
                     continue
-            raise TimeoutError(f"the bus run took more than run.time_limit_s = "
+            raise TimeoutError(f"the bus run took more than {TIME_LIMIT_NAME} = "
                                f"{time_limit_s:g} s and was stopped") from None
     return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
 
