@@ -29,6 +29,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from bus_tools.host.blas import single_threaded_casadi_blas
 from bus_tools.host.compiler import (JIT_FLAGS, NO_COMPILE_ENV, in_place_evaluator, jit_compiler,
                                      jit_directory)
 
@@ -462,6 +463,9 @@ class MotionPlanner:
         if backend not in BACKENDS:
             raise ValueError(f"unknown planner backend {backend!r}: expected one of "
                              f"{', '.join(BACKENDS)}")
+        # the same plans to the bit in a shell, a sweep's worker and any cluster
+        # (bus_tools.host.blas)
+        single_threaded_casadi_blas()
         # fatrop needs the stage-wise layout [x0, u0, ..., xN] with every variable in a stage:
         # mu becomes a 4th state with mu_{i+1} = mu_i (the same NLP, written stage by stage)
         self._mu_per_stage = backend == "fatrop"

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from bus_tools.host.blas import single_threaded_casadi_blas
+
 from .model import IDX, N_INPUTS, N_STATES, PlantModel, initial_state
 from .scenario import Scenario, ScenarioError
 from .world import MAX_BRAKE_TORQUE_NM, MAX_STEER_ANGLE_RAD, MAX_STEER_RATE_RADPS, World
@@ -279,9 +281,14 @@ def best_margin(scenario: Scenario, guess: Guess | None = None,
     collocation_times = _collocation_times(durations_guess, counts, tau[1:])
     for xc_var, times in zip(xcs, collocation_times):
         opti.set_initial(xc_var, guess.at(times)[0].T)
+    # converged means converged: IPOPT's acceptable stop (overall error 1e-4, the size of the
+    # input weight) left the after-phase's inputs unresolved, and on the paper's straight road
+    # those flown open loop spun the car off the road (docs/campaign.md)
     opti.solver("ipopt", {"print_time": False, "expand": True},
                 {"max_iter": settings.max_iterations, "print_level": 0, "sb": "yes",
-                 "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5})
+                 "tol": 1e-6, "acceptable_iter": 0})
+    # the same bits whatever the machine's cores (bus_tools.host.blas)
+    single_threaded_casadi_blas()
     try:
         solution = opti.solve()
         values = solution.value
