@@ -216,6 +216,7 @@ class Controller:
         self._last_solved: Plan | None = None
         self._braking_alone = False  # robust: braking alone stops the car short of the obstacle
         self._deferred_trigger: tuple | None = None
+        self._trigger_waits_a_step = False
         self.last_output: FollowerOutput | None = None
         self.last_reference: tuple[float, float, float] = (0.0, 0.0, 0.0)
         # the safety net (ControllerSettings.safety_net)
@@ -239,20 +240,28 @@ class Controller:
         return self.schedule.handed_over
 
     # -- planning ------------------------------------------------------------------------------
-    def _problem(self, start_s: float, start_state: np.ndarray, time_s: float
+    def _problem(self, start_s: float, start_state: np.ndarray, time_s: float,
+                 road: RoadKnowledge | None = None, obstacle: ObstacleKnowledge | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """kappa, emin, emax at the nodes, from what is known now (in the caller's thread: a
-        worker must not see road or obstacle updates that arrive while it solves)."""
+        """kappa, emin, emax at the nodes, from what is known now, or from ``road`` and
+        ``obstacle`` as known at a trigger (in the caller's thread: a worker must not see road
+        or obstacle updates that arrive while it solves)."""
+        road = self.road if road is None else road
+        obstacle = self.obstacle if obstacle is None else obstacle
         nodes = self.planner.node_positions(start_s)
         node_times = None
         if self.settings.predictive_obstacle:
             speed = math.sqrt(max(start_state[2], 1.0))
             node_times = (time_s + (nodes - nodes[0]) / speed
                           + self.settings.planner.replan_distance_m / speed)
-        return drivable_bounds(self.road, self.obstacle, nodes, time_s, node_times,
+        return drivable_bounds(road, obstacle, nodes, time_s, node_times,
                                self.settings.predictive_obstacle)
 
-    def _trigger(self, s: float, state_now: np.ndarray, time_ns: int, speed: float) -> None:
+    def _trigger(self, s: float, state_now: np.ndarray, time_ns: int, speed: float,
+                 active: Plan | None, road: RoadKnowledge, obstacle: ObstacleKnowledge | None
+                 ) -> None:
+        """Start the plan triggered by the sample at s, from what was known at that sample (a
+        deferred trigger runs after it: ``ExecutionSettings.defer_trigger``)."""
         p = self.settings.planner
         time_s = time_ns * 1e-9
         start = self.schedule.next_start(s)
@@ -261,8 +270,8 @@ class Controller:
                                            "skipped_solver_busy", False, math.nan, math.nan,
                                            math.nan, True, False))
         start_s = start.start_s_m
-        reference_plan = self.active if self.active is not None else braking_plan(s, speed, p)
-        start_state = predict_start_state(p, reference_plan, self.road.kappa_at, s, state_now,
+        reference_plan = active if active is not None else braking_plan(s, speed, p)
+        start_state = predict_start_state(p, reference_plan, road.kappa_at, s, state_now,
                                           start_s)
         start_speed = math.sqrt(max(start_state[2], 0.0))
         if self.schedule.hand_over(start_speed):
@@ -272,7 +281,7 @@ class Controller:
             self.active = braking_plan(s, speed, p, status="handover_braking")
             return
         previous = self._last_solved
-        kappa, emin, emax = self._problem(start_s, start_state, time_s)
+        kappa, emin, emax = self._problem(start_s, start_state, time_s, road, obstacle)
         self._solve = self.solves.solve(start_s, start_state, kappa, emin, emax, previous)
         self.schedule.schedule(start_s, s, time_ns, speed)
 
@@ -288,12 +297,13 @@ class Controller:
             plan.solve_s * 1e3, plan.iterations, plan.status, plan_is_usable(plan),
             plan.mu, plan.objective, budget_ms, missed, used))
 
-    def _activate(self, s: float) -> None:
+    def _activate(self, s: float) -> bool:
+        """Decide the fate of the pending plan once the car is at its start: whether it did."""
         if not self.schedule.due(s):
-            return
+            return False
         activation = self.schedule.activation(s, ready=self._solve.ready())
         if activation is None or activation.outcome is Outcome.WAIT:
-            return  # not ready at its start: the previous plan stays in use (the paper)
+            return False  # not ready at its start: the previous plan stays in use (the paper)
         solve, self._solve = self._solve, None
         wait_s = self.settings.execution.overlapped_wait_s
         if activation.outcome is Outcome.MISSED or not solve.wait(wait_s):
@@ -305,7 +315,7 @@ class Controller:
                             activation.slot.start_s_m, wait_s)
             solve.when_done(self._late_done)
             self._record(activation.slot, None, missed=True, used=False)
-            return
+            return True
         plan = solve.result()  # overlapped: waited for, as if solved at the trigger
         usable = plan_is_usable(plan)
         missed = activation.slot.missed(plan.solve_s, late=activation.outcome is Outcome.LATE)
@@ -323,6 +333,7 @@ class Controller:
                 self.first_plan = plan
             self.plans.append(plan)
         self._record(activation.slot, plan, missed=missed, used=usable)
+        return True
 
     def _late_done(self, plan: Plan) -> None:
         if plan_is_usable(plan):
@@ -494,11 +505,17 @@ class Controller:
                 self.active = braking_plan(s, speed, p, plan_id=0)
                 if self.settings.kind == "robust":
                     self._robust_detection(s, e, self._now[3], time_ns, speed)
-            self._activate(s)
-            if self.schedule.trigger_due(s, solver_busy=self.solves.busy()):
-                trigger = (s, np.array([e, self._now[3], speed**2]), time_ns, speed)
-                if self.settings.execution.defer_trigger:
+            activated = self._activate(s)
+            execution = self.settings.execution
+            if self._deferred_trigger is None and \
+                    self.schedule.trigger_due(s, solver_busy=self.solves.busy()):
+                trigger = (s, np.array([e, self._now[3], speed**2]), time_ns, speed,
+                           self.active, self.road, self.obstacle)
+                if execution.defer_trigger:
                     self._deferred_trigger = trigger
+                    # real time: not on the step that took a plan (ExecutionSettings)
+                    self._trigger_waits_a_step = activated and execution.deadline and \
+                        execution.trigger_after_activation_step
                 else:
                     self._trigger(*trigger)
         # robust braking alone follows its straight-line braking as aeb does (no fallback)
@@ -553,6 +570,9 @@ class Controller:
     def after_output(self) -> None:
         """With ``ExecutionSettings.defer_trigger``: start the plan that this step's sample
         triggered."""
+        if self._trigger_waits_a_step:
+            self._trigger_waits_a_step = False
+            return
         trigger, self._deferred_trigger = self._deferred_trigger, None
         if trigger is not None:
             self._trigger(*trigger)

@@ -76,6 +76,14 @@ class ExecutionSettings:
     bus): a trigger then does not delay that tick's command. The same plans either way (a plan
     starts 2 m later); only the hand-over to braking near standstill, decided at a trigger,
     takes effect one step later. False: the trigger runs inside ``Controller.step``."""
+    trigger_after_activation_step: bool = True
+    """``deadline`` (real time), with ``defer_trigger``: a trigger due on the step that took a
+    plan starts its plan after the next step's command instead, from the same sample. Taking a
+    plan (its checks, 0.25-0.4 ms) and starting the next one (prediction, bounds, hand-over to
+    the worker, 0.4-0.5 ms) fell on the same step at every plan, and that step's work then ran
+    past the next state: its command and often the one after came late (docs/bus.md, timing
+    validity). The plan is the same; its solve starts one step later. Without a deadline
+    nothing changes."""
     overlapped_wait_s: float = OVERLAPPED_WAIT_S
     """``overlapped``: how long the controller waits at a plan's start for its solve, s. A
     solve still running then is given up as missed, as with a deadline (the previous plan
@@ -200,7 +208,8 @@ def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettin
 
 
 def _solve_in_process(start_s, start_state, kappa, emin, emax, previous):
-    return _PROCESS_PLANNER.solve(start_s, start_state, kappa, emin, emax, previous=previous)
+    return _PROCESS_PLANNER.solve(start_s, start_state, kappa, emin, emax,
+                                  previous=previous).prepare_lookups()
 
 
 def _ready_in_process() -> bool:
@@ -256,7 +265,7 @@ class SolveExecution:
         self.settings = settings
         self.planner = planner
         self._executor: concurrent.futures.Executor | None = None
-        self._solve_fn = planner.solve
+        self._solve_fn = self._solve_on_worker_thread
         self._last_future: concurrent.futures.Future | None = None
         if settings.in_planner_process:
             import multiprocessing
@@ -275,6 +284,10 @@ class SolveExecution:
             self._executor = _DaemonThreadExecutor("planner", _planner_thread_init,
                                                    (settings.worker_nice,))
             self._executor.submit(lambda: None).result()  # the thread exists before the clock
+
+    def _solve_on_worker_thread(self, start_s, start_state, kappa, emin, emax, previous):
+        return self.planner.solve(start_s, start_state, kappa, emin, emax,
+                                  previous).prepare_lookups()
 
     @property
     def has_worker(self) -> bool:

@@ -252,6 +252,11 @@ class EcuNode:
         self.nb.send("ECU_COMMAND", {"tick_answered": tick, "steer_rate": steer,
                                      "brake_torque_1": torques[0], "brake_torque_2": torques[1],
                                      "brake_torque_3": torques[2], "brake_torque_4": torques[3]})
+        # the plans activated by this state are reported before a new one starts: handing a
+        # plan to a planner process keeps the process pool's threads busy for a while after,
+        # and every system call of this loop then waits for the GIL (docs/bus.md, timing
+        # validity)
+        self._send_new_plan_diagnostics()
         controller.after_output()  # a plan triggered by this state starts now, after the answer
         self._states_seen += 1
         av, a_perp, sigma = controller.last_reference
@@ -269,7 +274,6 @@ class EcuNode:
                 "Mz_des": clip("ECU_REFERENCE", "Mz_des", out.mz_des)})
         if self._states_seen % self.settings.status_period_ticks == 0:
             self._send_status("running")
-        self._send_new_plan_diagnostics()
         if self.recorder is not None:
             self.recorder.on_ecu_step(self)
 
@@ -408,6 +412,8 @@ class EcuNode:
                         return self.result
         finally:
             gc.enable()
+            if self._planner_watch is not None:
+                self._planner_watch.close()
             if self.controller is not None:
                 self.controller.close()
                 self.result.records = list(self.controller.records)

@@ -268,6 +268,15 @@ class Plan:
                 np.asarray(self.a_perp, dtype=float).tolist(), s_nodes[1] - s_nodes[0],
                 float(self.start_s_m), len(self.av) - 1)
 
+    def prepare_lookups(self) -> "Plan":
+        """Make the lists cached from the plan's fields now. They are otherwise made on first
+        use, in the 1 ms step that takes the plan (about 0.1 ms of numpy there): a planner
+        worker makes them before it hands the plan over (``ecu.execution``), and a plan sent
+        from a planner process brings them along in its pickle. The same values either way."""
+        for name in _PLAN_CACHES:
+            getattr(self, name)
+        return self
+
     def interval_index(self, s_m: float) -> int:
         _, _, _, _, ds, start, last = self._reference_lists
         return int(min(max((s_m - start) // ds, 0), last))
@@ -356,6 +365,11 @@ def outside_particle_model(state: np.ndarray) -> bool:
     """Whether [e, sigma, w] is outside the particle model (8): |sigma| >= pi/2, where tan
     sigma and 1 / cos sigma are undefined, or a value that is not finite."""
     return not np.all(np.isfinite(state)) or abs(float(state[1])) >= math.pi / 2
+
+
+_PLAN_CACHES = tuple(name for name, value in vars(Plan).items()
+                     if isinstance(value, cached_property))
+"""The names of what a plan caches from its own fields (``Plan.prepare_lookups``)."""
 
 
 def predict_start_state(params: PlannerParams, plan: Plan, kappa_of_s, s_now: float,

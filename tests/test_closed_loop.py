@@ -144,6 +144,60 @@ def test_overlapped_solve_gives_the_same_run_as_solving_at_the_trigger(runs, wor
         [(r.plan_id, r.start_s_m, r.objective) for r in reference.controller.records]
 
 
+@pytest.mark.parametrize("after_activation_step", [True, False])
+def test_in_real_time_a_trigger_on_the_step_that_took_a_plan_waits_a_step(runs,
+                                                                          after_activation_step):
+    """Real time (a deadline, a worker): the trigger due on the step that took a plan starts
+    its plan after the next step's command (``trigger_after_activation_step``), from what was
+    known at its own sample: the same problems and plans as solving at the trigger. Every
+    solve is waited for at once here, so that none misses its deadline."""
+    from ecu.controller import Controller, ControllerSettings
+    from ecu.execution import ExecutionMode, ExecutionSettings
+
+    class WaitingController(Controller):
+        def __init__(self, settings):
+            super().__init__(settings)
+            self.steps, self.solve_steps, self.activation_steps = 0, [], []
+            solve = self.solves.solve
+
+            def counted(*args):
+                self.solve_steps.append(self.steps)
+                return solve(*args)
+            self.solves.solve = counted
+
+        def step(self, *args):
+            self.steps += 1
+            records = len(self.records)
+            out = super().step(*args)
+            if len(self.records) > records:
+                self.activation_steps.append(self.steps)
+            return out
+
+        def after_output(self):
+            super().after_output()
+            if self._solve is not None:
+                assert self._solve.wait(120)
+
+    controller = WaitingController(ControllerSettings(execution=ExecutionSettings(
+        ExecutionMode.DEADLINE, worker="thread",
+        trigger_after_activation_step=after_activation_step)))
+    try:
+        run = run_closed_loop(BUILTIN_SCENARIOS["moving"], controller=controller)
+    finally:
+        controller.close()
+    reference = runs["moving"]
+    # (not the records' ``missed``: with a deadline that compares a solve's wall time with
+    # its budget, and a busy host may take longer than the time to drive 2 m)
+    assert [(r.plan_id, r.start_s_m, r.objective, r.used) for r in run.controller.records] \
+        == [(r.plan_id, r.start_s_m, r.objective, r.used) for r in reference.controller.records]
+    assert run.summary["v_at_obstacle_kmh"] == reference.summary["v_at_obstacle_kmh"]
+    # the first plan is triggered at detection, each later one where the one before it starts
+    activations = controller.activation_steps[:len(controller.solve_steps) - 1]
+    delay = 1 if after_activation_step else 0
+    assert len(activations) >= 15
+    assert controller.solve_steps[1:len(activations) + 1] == [k + delay for k in activations]
+
+
 def test_a_deferred_trigger_makes_the_same_plans(runs):
     """defer_trigger (the default) starts a plan after the step's output: the same problems
     and plans as a trigger inside the step, the same run until the hand-over near standstill."""

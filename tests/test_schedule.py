@@ -15,7 +15,7 @@ import pytest
 from bus_tools.can.codec import load_database
 from ecu.bus_contract import PLAN_STATUS_NAMES, EcuSignals, plan_status_name
 from ecu.execution import ExecutionMode, ExecutionSettings, SolveExecution
-from ecu.planner import MotionPlanner
+from ecu.planner import _PLAN_CACHES, MotionPlanner
 from ecu.schedule import LATE_TOLERANCE_M, Outcome, ReplanSchedule
 
 REPLAN_M = 2.0
@@ -181,6 +181,27 @@ def _same_plan(a, b) -> None:
     assert a.status == b.status and a.objective == b.objective and a.mu == b.mu
     for name in ("e", "sigma", "w", "av", "a_perp"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_a_plan_from_a_worker_arrives_with_the_lookups_the_1_ms_steps_read(planner, worker):
+    """The worker makes a plan's cached lookups (``Plan.prepare_lookups``), so that the ECU's
+    step that takes the plan does not: the same values as made on first use."""
+    problem = _problem(planner, 4.0)
+    inline = SolveExecution(ExecutionSettings(), planner, planner.params, planner.settings)
+    expected = inline.solve(*problem, previous=None).result()
+    assert not any(name in vars(expected) for name in _PLAN_CACHES)  # made on first use
+    execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker=worker),
+                               planner, planner.params, planner.settings)
+    try:
+        plan = execution.solve(*problem, previous=None).result()
+    finally:
+        execution.close()
+    _same_plan(plan, expected)
+    assert len(_PLAN_CACHES) >= 4
+    for name in _PLAN_CACHES:
+        assert name in vars(plan), name
+        assert getattr(plan, name) == getattr(expected, name), name
 
 
 @pytest.mark.parametrize("mode", [ExecutionMode.OVERLAPPED, ExecutionMode.DEADLINE])

@@ -109,6 +109,39 @@ def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
         child.wait()
 
 
+def test_the_planner_watch_keeps_its_files_open_drops_an_ended_thread_and_closes():
+    """The watch reads each task's schedstat through a file it opened once (the ECU's 1 kHz
+    loop reads it once per plan); a thread that ends is dropped, the others still count."""
+    if thread_schedstat() is None:
+        pytest.skip("no /proc/.../schedstat on this kernel (CONFIG_SCHED_INFO)")
+    child = subprocess.Popen([sys.executable, "-c",
+                              "import sys, threading, time\n"
+                              "t = threading.Thread(target=time.sleep, args=(1.0,))\n"
+                              "t.start(); print('ready', flush=True); t.join()\n"
+                              "start = time.process_time()\n"
+                              "while time.process_time() - start < 0.1: pass\n"
+                              "sys.stdin.readline()"],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        fds_before = len(os.listdir("/proc/self/fd"))
+        watch = PlannerWatch(child.pid)
+        assert len(os.listdir("/proc/self/fd")) == fds_before + 2  # the main thread, the other
+        deadline = time.monotonic() + 30
+        while (process_schedstat(child.pid) or (0,))[0] < 0.1e9 and \
+                time.monotonic() < deadline:
+            time.sleep(0.02)  # the sleeping thread has ended, the main thread spins 0.1 s
+        assert len(os.listdir(f"/proc/{child.pid}/task")) == 1
+        cpu, waited = watch.interval()
+        assert cpu > 50.0 and waited >= 0.0
+        assert len(os.listdir("/proc/self/fd")) == fds_before + 1  # the ended thread's: closed
+        watch.close()
+        assert len(os.listdir("/proc/self/fd")) == fds_before
+    finally:
+        child.kill()
+        child.wait()
+
+
 # -- real-time runs ----------------------------------------------------------------------------
 needs_netns = pytest.mark.skipif(not netns.can_unshare(),
                                  reason="no private network namespace (needs root and unshare -n)")
