@@ -2,7 +2,8 @@
 
 Each tick k (1 ms): the perception frames when due (ENV_OBSTACLE and one ENV_ROAD segment every
 20 ms), then PLANT_STATE(k); then the command that answers k is applied (zero-order hold) and
-the world integrates k -> k + 1.
+the world integrates k -> k + 1. In real time the perception frames of tick k follow its
+command (or the end of its window) instead, so that they never delay an answer.
 
 - lockstep: the plant waits for the ECU_COMMAND answering tick k before integrating it;
   deterministic, as fast as the two processes allow.
@@ -337,8 +338,6 @@ class PlantNode:
                     self._handle(decoded)
             self._last_jitter_us = (time.monotonic_ns() - deadline) * 1e-3
             self.jitter_us.append(self._last_jitter_us)
-            if k % PERCEPTION_PERIOD_TICKS == 0:
-                self._send_environment()
             if k % STATUS_PERIOD_TICKS == 0:
                 self._send_status("running")
             self._send_state()
@@ -347,6 +346,12 @@ class PlantNode:
                 self._handle(decoded)
                 if self._last_command_tick == k:
                     break
+            if k % PERCEPTION_PERIOD_TICKS == 0:
+                # after this tick's command (or its window), not before the state: sent first,
+                # the obstacle and road frames took their time from the ECU's window to answer,
+                # and 16 of 71 late commands fell on these ticks. The ECU knows the observation
+                # from its next step, 1 ms later than in lockstep (docs/bus.md, timing validity)
+                self._send_environment()
             if k > 0 and self._last_command_tick < k:
                 self.late_commands += 1
                 self.late_streak += 1

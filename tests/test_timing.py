@@ -157,6 +157,42 @@ def realtime_run(tmp_path: Path, name: str, *extra: str) -> tuple[dict, str]:
     return json.loads(summary.read_text()), proc.stdout + proc.stderr
 
 
+@needs_netns
+@pytest.mark.slow
+def test_in_real_time_the_perception_frames_follow_the_command_of_their_tick(tmp_path):
+    """The plant sends a tick's ENV frames after the ECU_COMMAND that answers its state (or
+    after the cut-off when that command is late), so that they never shorten the ECU's window
+    to answer (docs/bus.md, timing validity). The log holds the frames in the order they came."""
+    from bus_tools.can.codec import load_database
+    from bus_tools.can.framelog import read_log
+    log = tmp_path / "bus.log"
+    summary, _ = realtime_run(tmp_path, "perception", "--candump", str(log))
+    db = load_database()
+    names = {m.frame_id: m.name for m in db.messages}
+    state_ticks, answered, env_after_answer = set(), set(), []
+    for frame in read_log(log):
+        name = names.get(frame.arbitration_id)
+        if name not in ("PLANT_STATE", "ECU_COMMAND", "ENV_OBSTACLE"):
+            continue
+        signals = db.get_message_by_name(name).decode(frame.data, decode_choices=False)
+        if name == "PLANT_STATE":
+            state_ticks.add(int(signals["tick"]))
+        elif name == "ECU_COMMAND":
+            answered.add(int(signals["tick_answered"]))
+        else:
+            tick = int(signals["measured_tick"])
+            env_after_answer.append((tick, tick in state_ticks, tick in answered))
+    # the run's ticks (the plant announces the obstacle before its clock starts too)
+    run_env = [(after_state, after_answer) for tick, after_state, after_answer
+               in env_after_answer if tick > 0]
+    assert len(run_env) >= 15, run_env
+    assert all(after_state for after_state, _ in run_env)  # before: ahead of their state
+    # after the answer but where the answer was late (a busy host: a loose bound)
+    late_fraction = summary["bus"]["late_commands"] / summary["ticks"]
+    followed = sum(after_answer for _, after_answer in run_env)
+    assert followed >= len(run_env) * (0.9 - 5 * late_fraction), (followed, late_fraction)
+
+
 def _machine_busy_s() -> float:
     """CPU seconds the whole machine has spent busy (every process, the host's steal too)."""
     fields = [int(v) for v in Path("/proc/stat").read_text().split("\n")[0].split()[1:9]]
