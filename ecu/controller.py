@@ -569,7 +569,8 @@ class Controller:
 
     def after_output(self) -> None:
         """With ``ExecutionSettings.defer_trigger``: start the plan that this step's sample
-        triggered."""
+        triggered; in real time, when this step took a plan, after the next step's output
+        instead (``ExecutionSettings.trigger_after_activation_step``)."""
         if self._trigger_waits_a_step:
             self._trigger_waits_a_step = False
             return
