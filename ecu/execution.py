@@ -207,6 +207,10 @@ def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettin
     _PROCESS_PLANNER.warm_up()
 
 
+_ONE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+"""The planner process's environment beside the ECU's: no BLAS or OpenMP threads of its own."""
+
+
 def _solve_in_process(start_s, start_state, kappa, emin, emax, previous):
     return _PROCESS_PLANNER.solve(start_s, start_state, kappa, emin, emax,
                                   previous=previous).prepare_lookups()
@@ -277,8 +281,22 @@ class SolveExecution:
                 initargs=(settings.worker_nice, params, solver))
             self._solve_fn = _solve_in_process
             # start it and wait for its planner now, not at the first trigger
-            if not self._executor.submit(_ready_in_process).result(
-                    timeout=PLANNER_PROCESS_START_TIMEOUT_S):
+            # with one BLAS thread from its start (it inherits this environment): the planner
+            # pins casadi's OpenBLAS to one thread anyway (bus_tools.host.blas), and numpy's
+            # server thread, made at import while the process still had the real-time loop's
+            # SCHED_FIFO, woke now and then at that priority beside the nodes' loops
+            saved = {name: os.environ.get(name) for name in _ONE_THREAD_ENV}
+            os.environ.update(_ONE_THREAD_ENV)
+            try:
+                started = self._executor.submit(_ready_in_process)
+                ready = started.result(timeout=PLANNER_PROCESS_START_TIMEOUT_S)
+            finally:
+                for name, value in saved.items():
+                    if value is None:
+                        os.environ.pop(name, None)
+                    else:
+                        os.environ[name] = value
+            if not ready:
                 raise RuntimeError("the planner process did not build its planner")
         elif settings.uses_worker:
             self._executor = _DaemonThreadExecutor("planner", _planner_thread_init,

@@ -381,6 +381,26 @@ def test_a_plan_status_name_maps_to_the_dbc_value():
     assert signals.plan_status_code(solved) == table["solved"]
 
 
+def test_the_planner_process_has_one_thread_and_the_ecus_environment_is_unchanged(planner,
+                                                                                  monkeypatch):
+    """The planner process starts with one BLAS thread: numpy's and casadi's OpenBLAS make no
+    server threads, which a real-time ECU's planner would otherwise have at its SCHED_FIFO."""
+    import os
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker="process"),
+                               planner, planner.params, planner.settings)
+    try:
+        (pid,) = execution._executor._processes
+        assert os.listdir(f"/proc/{pid}/task") == [str(pid)]
+        plan = execution.solve(*_problem(planner, 4.0), previous=None).result()
+        assert plan.success
+        assert os.listdir(f"/proc/{pid}/task") == [str(pid)]
+    finally:
+        execution.close()
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "2" and "OMP_NUM_THREADS" not in os.environ
+
+
 def test_closing_terminates_a_planner_process_whose_solve_never_returns(planner):
     """fatrop 1.1.8 once looped for good inside a solve (docs/controller.md, the solver back
     ends): ``close`` must not wait for it. A sleep an hour long stands in for that solve."""
