@@ -66,13 +66,28 @@ def limits(plan_budget_ms: float) -> dict:
 
 
 # -- the kernel's scheduler statistics -------------------------------------------------------
+def _schedstat_fields(content: str | bytes) -> tuple[int, int]:
+    """(ns on a CPU, ns waiting on a run queue) from a ``schedstat`` file's content; raises
+    ValueError or IndexError on anything else (an ended task's empty read)."""
+    fields = content.split()
+    return int(fields[0]), int(fields[1])
+
+
 def _schedstat(path: str | Path) -> tuple[int, int] | None:
     """(ns on a CPU, ns waiting on a run queue) of one task, or None where not available."""
     try:
-        fields = Path(path).read_text().split()
-        return int(fields[0]), int(fields[1])
+        return _schedstat_fields(Path(path).read_text())
     except (OSError, ValueError, IndexError):
         return None
+
+
+def _task_schedstat_paths(pid: int) -> list[str] | None:
+    """The ``schedstat`` file of every thread of process ``pid``, None if it has none."""
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return None
+    return [f"/proc/{pid}/task/{tid}/schedstat" for tid in tasks]
 
 
 def thread_schedstat() -> tuple[int, int] | None:
@@ -82,14 +97,13 @@ def thread_schedstat() -> tuple[int, int] | None:
 
 def process_schedstat(pid: int) -> tuple[int, int] | None:
     """The same, summed over every thread of process ``pid``."""
-    run = wait = 0
-    try:
-        tasks = os.listdir(f"/proc/{pid}/task")
-    except OSError:
+    paths = _task_schedstat_paths(pid)
+    if paths is None:
         return None
+    run = wait = 0
     found = False
-    for tid in tasks:
-        stat = _schedstat(f"/proc/{pid}/task/{tid}/schedstat")
+    for path in paths:
+        stat = _schedstat(path)
         if stat is not None:
             run, wait, found = run + stat[0], wait + stat[1], True
     return (run, wait) if found else None
@@ -129,13 +143,9 @@ class PlannerWatch:
     def __init__(self, pid: int) -> None:
         self.pid = pid
         self._fds: list[int] = []
-        try:
-            tasks = os.listdir(f"/proc/{pid}/task")
-        except OSError:
-            tasks = []
-        for tid in tasks:
+        for path in _task_schedstat_paths(pid) or ():
             try:
-                self._fds.append(os.open(f"/proc/{pid}/task/{tid}/schedstat", os.O_RDONLY))
+                self._fds.append(os.open(path, os.O_RDONLY))
             except OSError:
                 continue
         self._last = self._read()
@@ -145,11 +155,12 @@ class PlannerWatch:
         found = False
         for fd in list(self._fds):
             try:
-                fields = os.pread(fd, 128, 0).split()
-                run, wait, found = run + int(fields[0]), wait + int(fields[1]), True
+                task_run, task_wait = _schedstat_fields(os.pread(fd, 128, 0))
             except (OSError, ValueError, IndexError):  # the task ended
                 self._fds.remove(fd)
                 os.close(fd)
+                continue
+            run, wait, found = run + task_run, wait + task_wait, True
         return (run, wait) if found else None
 
     def interval(self) -> tuple[float, float] | None:
