@@ -501,7 +501,8 @@ class Controller:
             self.active = braking_plan(s, speed, p, plan_id=0, status="aeb_braking")
         if self.road is not None and self.obstacle is not None and \
                 not self.schedule.handed_over and not aeb:
-            if self.schedule.detect(s):  # the first 2 m are straight-line braking
+            detected = self.schedule.detect(s)
+            if detected:  # the first 2 m are straight-line braking
                 self.active = braking_plan(s, speed, p, plan_id=0)
                 if self.settings.kind == "robust":
                     self._robust_detection(s, e, self._now[3], time_ns, speed)
@@ -513,9 +514,10 @@ class Controller:
                            self.active, self.road, self.obstacle)
                 if execution.defer_trigger:
                     self._deferred_trigger = trigger
-                    # real time: not on the step that took a plan (ExecutionSettings)
-                    self._trigger_waits_a_step = activated and execution.deadline and \
-                        execution.trigger_after_activation_step
+                    # real time: not on the step that took a plan, nor on the detection's
+                    # (ExecutionSettings)
+                    self._trigger_waits_a_step = (activated or detected) and \
+                        execution.deadline and execution.trigger_after_activation_step
                 else:
                     self._trigger(*trigger)
         # robust braking alone follows its straight-line braking as aeb does (no fallback)

@@ -15,11 +15,13 @@ the replanning schedule):
 
 A worker is a thread (CasADi releases the GIL inside IPOPT, but the planner's Python around each
 solve then holds the 1 kHz loop for 0.2-0.4 ms at a time) or a process with its own planner
-(one start, about 1 s, and the pickling of each problem and plan, tens of microseconds).
+(one start, about 1 s), fed over a pipe by the caller's own thread: each problem pickled and
+written by the caller, each plan read and unpickled by the caller, tens of microseconds each.
 """
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import enum
 import logging
@@ -78,12 +80,13 @@ class ExecutionSettings:
     takes effect one step later. False: the trigger runs inside ``Controller.step``."""
     trigger_after_activation_step: bool = True
     """``deadline`` (real time), with ``defer_trigger``: a trigger due on the step that took a
-    plan starts its plan after the next step's command instead, from the same sample. Taking a
-    plan (its checks, 0.25-0.4 ms) and starting the next one (prediction, bounds, hand-over to
-    the worker, 0.4-0.5 ms) fell on the same step at every plan, and that step's work then ran
-    past the next state: its command and often the one after came late (docs/bus.md, timing
-    validity). The plan is the same; its solve starts one step later. Without a deadline
-    nothing changes."""
+    plan, or on the step that detected the obstacle, starts its plan after the next step's
+    command instead, from the same sample. Taking a plan (its checks, 0.25-0.4 ms) and starting
+    the next one (prediction, bounds, hand-over to the worker, 0.4-0.5 ms) fell on the same
+    step at every plan, and that step's work then ran past the next state: its command and
+    often the one after came late (docs/bus.md, timing validity). The detection's step is the
+    loop's first in the paper's scenarios, where every path runs for the first time. The plan
+    is the same; its solve starts one step later. Without a deadline nothing changes."""
     overlapped_wait_s: float = OVERLAPPED_WAIT_S
     """``overlapped``: how long the controller waits at a plan's start for its solve, s. A
     solve still running then is given up as missed, as with a deadline (the previous plan
@@ -185,6 +188,9 @@ class _DaemonThreadExecutor(concurrent.futures.Executor):
 
 _PROCESS_PLANNER: MotionPlanner | None = None
 """In a planner process (and only there): its planner, built by ``_planner_process_init``."""
+_PROCESS_LAST_PLAN: Plan | None = None
+"""In a planner process: the last plan it solved, which the ECU names by its id as the next
+warm start instead of sending it back (``_PlannerProcess.submit_solve``)."""
 
 
 def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettings) -> None:
@@ -198,7 +204,7 @@ def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettin
         import ctypes
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the pool's own EOF handling remains
+    except (OSError, AttributeError):  # not Linux: the pipe's end of file remains
         log.debug("no PR_SET_PDEATHSIG for the planner process", exc_info=True)
     if os.getppid() == 1:  # the ECU died before prctl took effect
         os._exit(1)
@@ -207,17 +213,233 @@ def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettin
     _PROCESS_PLANNER.warm_up()
 
 
+def _planner_process_main(connection, nice: int, params: PlannerParams,
+                          solver: SolverSettings) -> None:
+    """The planner process's only thread: build the planner, then answer each call that comes
+    over ``connection`` in order, ``(ok, result or exception)``, until ``None`` or the ECU's
+    end closes."""
+    try:
+        _planner_process_init(nice, params, solver)
+        broken = None
+    except Exception as exc:  # noqa: BLE001 - every call then fails with it
+        log.exception("the planner process's start failed")
+        broken = RuntimeError(f"the planner process's start failed: {exc!r}")
+    while True:
+        try:
+            call = connection.recv()
+        except (EOFError, OSError):
+            return  # the ECU closed its end, or died
+        if call is None:
+            return
+        fn, args = call
+        if broken is not None:
+            reply = (False, broken)
+        else:
+            try:
+                reply = (True, fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - the ECU's future carries it
+                reply = (False, exc)
+        try:
+            connection.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # noqa: BLE001 - an exception that does not pickle
+            connection.send((False, RuntimeError(f"planner process: {reply[1]!r} ({exc})")))
+
+
+@dataclass(frozen=True)
+class _LastPlan:
+    """The planner process's own last plan, named by its id (``_PROCESS_LAST_PLAN``)."""
+
+    plan_id: int
+
+
 _ONE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 """The planner process's environment beside the ECU's: no BLAS or OpenMP threads of its own."""
 
 
 def _solve_in_process(start_s, start_state, kappa, emin, emax, previous):
-    return _PROCESS_PLANNER.solve(start_s, start_state, kappa, emin, emax,
+    global _PROCESS_LAST_PLAN
+    if isinstance(previous, _LastPlan):
+        if _PROCESS_LAST_PLAN is None or _PROCESS_LAST_PLAN.plan_id != previous.plan_id:
+            raise RuntimeError(f"the planner process has no plan {previous.plan_id} to start "
+                               "from")
+        previous = _PROCESS_LAST_PLAN
+    plan = _PROCESS_PLANNER.solve(start_s, start_state, kappa, emin, emax,
                                   previous=previous).prepare_lookups()
+    _PROCESS_LAST_PLAN = plan
+    return plan
 
 
 def _ready_in_process() -> bool:
     return _PROCESS_PLANNER is not None
+
+
+class _PipeFuture:
+    """A call in the planner process, with the methods of ``concurrent.futures.Future`` that
+    ``Solve`` and ``SolveExecution`` use. No thread completes it: the caller's own ``done``,
+    ``result`` and ``add_done_callback`` read the pipe (``_PlannerProcess``)."""
+
+    def __init__(self, process: "_PlannerProcess") -> None:
+        self._process = process
+        self._finished = False
+        self._succeeded = False
+        self._value: object = None
+        self._callbacks: list[Callable[["_PipeFuture"], None]] = []
+
+    def done(self) -> bool:
+        if not self._finished:
+            self._process.receive_ready()
+        return self._finished
+
+    def cancelled(self) -> bool:
+        return self._finished and isinstance(self._value, concurrent.futures.CancelledError)
+
+    def result(self, timeout: float | None = None):
+        """The call's result, waiting up to ``timeout`` s (None: for good) for its reply."""
+        if not self._finished:
+            self._process.receive_until(self, timeout)
+            if not self._finished:
+                raise concurrent.futures.TimeoutError()
+        if self._succeeded:
+            return self._value
+        raise self._value
+
+    def add_done_callback(self, fn: Callable[["_PipeFuture"], None]) -> None:
+        """Call ``fn`` with this future once done: now, or when a later read finds its reply."""
+        if self._finished:
+            fn(self)
+        else:
+            self._callbacks.append(fn)
+
+    def _finish(self, succeeded: bool, value: object) -> None:
+        self._finished, self._succeeded, self._value = True, succeeded, value
+        callbacks, self._callbacks = self._callbacks, []
+        for fn in callbacks:
+            try:
+                fn(self)
+            except Exception:  # noqa: BLE001 - as concurrent.futures does
+                log.exception("a planner callback failed")
+
+
+class _PlannerProcess:
+    """The planner process, fed over a pipe by the caller's own thread: the ECU has no threads
+    for it. ``ProcessPoolExecutor``'s manager and feeder threads pickled each problem beside
+    the real-time loop, and held the GIL against it in the steps after every trigger
+    (docs/bus.md, timing validity). Here a call is pickled and written by ``submit``, in the
+    caller's thread (the ECU: after the step's command, ``Controller.after_output``); its reply
+    is read and unpickled by the first ``done`` or ``result`` that finds it. Calls are answered
+    in order."""
+
+    def __init__(self, nice: int, params: PlannerParams, solver: SolverSettings) -> None:
+        import multiprocessing
+        import select
+        # spawn, not fork: the node may run threads (the recorder's) that fork would copy in
+        # whatever state they are
+        context = multiprocessing.get_context("spawn")
+        self._connection, child_end = context.Pipe()
+        self.process = context.Process(target=_planner_process_main, name="moose-hil-planner",
+                                       args=(child_end, nice, params, solver), daemon=True)
+        # with one BLAS thread from its start (it inherits this environment): the planner pins
+        # casadi's OpenBLAS to one thread anyway (bus_tools.host.blas), and numpy's server
+        # thread, made at import while the process still had the real-time loop's SCHED_FIFO,
+        # woke now and then at that priority beside the nodes' loops
+        saved = {name: os.environ.get(name) for name in _ONE_THREAD_ENV}
+        os.environ.update(_ONE_THREAD_ENV)
+        try:
+            self.process.start()
+        finally:
+            for name, value in saved.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
+        child_end.close()
+        self._poll = select.poll()  # one system call a look, not a selector built each time
+        self._poll.register(self._connection.fileno(), select.POLLIN)
+        self._pending: collections.deque[_PipeFuture] = collections.deque()
+        self._last_received: Plan | None = None
+        self._broken: BaseException | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def submit(self, fn: Callable, /, *args) -> _PipeFuture:
+        """Call ``fn(*args)`` in the planner process (``fn`` a module's function)."""
+        future = _PipeFuture(self)
+        if self._broken is not None:
+            future._finish(False, self._broken)
+            return future
+        try:
+            self._connection.send((fn, args))
+        except (OSError, EOFError) as exc:
+            self._break(exc)
+            future._finish(False, self._broken)
+            return future
+        self._pending.append(future)
+        return future
+
+    def submit_solve(self, start_s, start_state, kappa, emin, emax,
+                     previous: Plan | None) -> _PipeFuture:
+        """A solve of (12). A previous plan that is the process's own last one is named by its
+        id, not pickled again (17 kB, about 0.1 ms of the caller's thread at each trigger)."""
+        if previous is not None and previous is self._last_received and not self._pending:
+            previous = _LastPlan(previous.plan_id)
+        return self.submit(_solve_in_process, start_s, start_state, kappa, emin, emax,
+                           previous)
+
+    def receive_ready(self) -> None:
+        """Read every reply already in the pipe, without waiting."""
+        while self._pending and self._poll.poll(0):
+            self._receive()
+
+    def receive_until(self, future: _PipeFuture, timeout_s: float | None) -> None:
+        """Read replies until ``future`` has its own, or ``timeout_s`` has passed."""
+        import time
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not future._finished and self._pending:
+            remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            if not self._connection.poll(remaining):
+                return
+            self._receive()
+
+    def _receive(self) -> None:
+        try:
+            succeeded, value = self._connection.recv()
+        except (EOFError, OSError) as exc:
+            self._break(exc)
+            return
+        if succeeded and isinstance(value, Plan):
+            self._last_received = value
+        self._pending.popleft()._finish(succeeded, value)
+
+    def _break(self, cause: BaseException) -> None:
+        """The process is gone: every call waiting, and every later one, fails."""
+        self.process.join(timeout=1.0)
+        self._broken = RuntimeError(f"the planner process ended (exit code "
+                                    f"{self.process.exitcode}): {cause!r}")
+        while self._pending:
+            self._pending.popleft()._finish(False, self._broken)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """End the process once it has answered the call it is in; ``wait``: until it has
+        ended (terminated after ``CLOSE_TIMEOUT_S``). Calls not answered are cancelled."""
+        while self._pending:
+            self._pending.popleft()._finish(False, concurrent.futures.CancelledError())
+        try:
+            self._connection.send(None)
+        except (OSError, EOFError):
+            pass
+        if wait:
+            self.process.join(timeout=CLOSE_TIMEOUT_S)
+            if self.process.is_alive():
+                self.terminate()
+        self._connection.close()
+
+    def terminate(self) -> None:
+        self.process.terminate()
+        self.process.join(timeout=5.0)
 
 
 # -- one solve -----------------------------------------------------------------------------------
@@ -240,8 +462,13 @@ class Solve:
         """Wait up to ``timeout_s`` for the solve; whether it is done."""
         if self._future is None:
             return True
-        done, _ = concurrent.futures.wait([self._future], timeout=timeout_s)
-        return bool(done)
+        try:
+            self._future.result(timeout=timeout_s)
+        except concurrent.futures.TimeoutError:
+            return False
+        except Exception:  # noqa: BLE001 - a failed solve is done too; result() raises it
+            pass
+        return True
 
     def when_done(self, callback: Callable[[Plan], None]) -> None:
         """Call ``callback`` with the plan once solved (a failed solve is only logged)."""
@@ -268,34 +495,21 @@ class SolveExecution:
                  params: PlannerParams, solver: SolverSettings) -> None:
         self.settings = settings
         self.planner = planner
-        self._executor: concurrent.futures.Executor | None = None
-        self._solve_fn = self._solve_on_worker_thread
-        self._last_future: concurrent.futures.Future | None = None
+        self._executor: _DaemonThreadExecutor | _PlannerProcess | None = None
+        self._last_future: concurrent.futures.Future | _PipeFuture | None = None
         if settings.in_planner_process:
-            import multiprocessing
-            # spawn, not fork: the node may run threads (the recorder's) that fork would copy
-            # in whatever state they are
-            self._executor = concurrent.futures.ProcessPoolExecutor(
-                1, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_planner_process_init,
-                initargs=(settings.worker_nice, params, solver))
-            self._solve_fn = _solve_in_process
-            # start it and wait for its planner now, not at the first trigger
-            # with one BLAS thread from its start (it inherits this environment): the planner
-            # pins casadi's OpenBLAS to one thread anyway (bus_tools.host.blas), and numpy's
-            # server thread, made at import while the process still had the real-time loop's
-            # SCHED_FIFO, woke now and then at that priority beside the nodes' loops
-            saved = {name: os.environ.get(name) for name in _ONE_THREAD_ENV}
-            os.environ.update(_ONE_THREAD_ENV)
+            # started, and its planner built, now, not at the first trigger
+            self._executor = _PlannerProcess(settings.worker_nice, params, solver)
             try:
-                started = self._executor.submit(_ready_in_process)
-                ready = started.result(timeout=PLANNER_PROCESS_START_TIMEOUT_S)
-            finally:
-                for name, value in saved.items():
-                    if value is None:
-                        os.environ.pop(name, None)
-                    else:
-                        os.environ[name] = value
+                ready = self._executor.submit(_ready_in_process).result(
+                    timeout=PLANNER_PROCESS_START_TIMEOUT_S)
+            except concurrent.futures.TimeoutError:
+                self._executor.terminate()
+                raise RuntimeError(f"the planner process did not build its planner within "
+                                   f"{PLANNER_PROCESS_START_TIMEOUT_S:.0f} s") from None
+            except BaseException:
+                self._executor.terminate()
+                raise
             if not ready:
                 raise RuntimeError("the planner process did not build its planner")
         elif settings.uses_worker:
@@ -321,8 +535,12 @@ class SolveExecution:
         """Solve (12) as the mode says: now, or handed to the worker."""
         if self._executor is None:
             return self.solve_inline(start_s, start_state, kappa, emin, emax, previous)
-        future = self._executor.submit(self._solve_fn, start_s, start_state, kappa, emin, emax,
-                                       previous)
+        if isinstance(self._executor, _PlannerProcess):
+            future = self._executor.submit_solve(start_s, start_state, kappa, emin, emax,
+                                                 previous)
+        else:
+            future = self._executor.submit(self._solve_on_worker_thread, start_s, start_state,
+                                           kappa, emin, emax, previous)
         self._last_future = future
         return Solve(future=future)
 
@@ -347,7 +565,7 @@ class SolveExecution:
                 if self.settings.in_planner_process:
                     log.warning("the planner process still solves after %.1f s: terminated",
                                 timeout_s)
-                    self._terminate_planner_process()
+                    self._executor.terminate()
                 else:
                     log.warning("the planner thread still solves after %.1f s: left behind",
                                 timeout_s)
@@ -357,11 +575,7 @@ class SolveExecution:
                 log.debug("the last solve failed while closing", exc_info=True)
         self._executor.shutdown(wait=True, cancel_futures=True)
 
-    def _terminate_planner_process(self) -> None:
-        terminate = getattr(self._executor, "terminate_workers", None)  # Python >= 3.14
-        if terminate is not None:
-            terminate()
-            return
-        for process in list(getattr(self._executor, "_processes", {}).values()):
-            process.terminate()
-            process.join(timeout=5.0)
+    @property
+    def planner_pid(self) -> int | None:
+        """The planner process's id (``worker`` ``process``), else None."""
+        return self._executor.pid if isinstance(self._executor, _PlannerProcess) else None

@@ -217,14 +217,13 @@ class EcuNode:
         self.controller = Controller(settings, planner=self.planner)
         self.result.mode = mode
         if realtime:
-            from bus_tools.host.timing import PlannerWatch, child_pids, thread_schedstat
+            from bus_tools.host.timing import PlannerWatch, thread_schedstat
             self._loop_schedstat = thread_schedstat()
-            planners = child_pids("multiprocessing") if execution.in_planner_process else []
-            if len(planners) == 1:
-                self._planner_watch = PlannerWatch(planners[0])
+            planner_pid = self.controller.solves.planner_pid
+            if planner_pid is not None:
+                self._planner_watch = PlannerWatch(planner_pid)
             else:
-                log.info("planner process not identified (%s): its CPU waits are not measured",
-                         planners)
+                log.info("no planner process: the planner's CPU waits are not measured")
         if self._road is not None:
             self.controller.set_road(self._road)
         self.controller.set_obstacle(self._obstacle)
@@ -252,10 +251,9 @@ class EcuNode:
         self.nb.send("ECU_COMMAND", {"tick_answered": tick, "steer_rate": steer,
                                      "brake_torque_1": torques[0], "brake_torque_2": torques[1],
                                      "brake_torque_3": torques[2], "brake_torque_4": torques[3]})
-        # the plans activated by this state are reported before a new one starts: handing a
-        # plan to a planner process keeps the process pool's threads busy for a while after,
-        # and every system call of this loop then waits for the GIL (docs/bus.md, timing
-        # validity)
+        # the plans activated by this state are reported before a new one starts: its
+        # hand-over to the planner (prediction, bounds, the pipe) comes last in the step
+        # (docs/bus.md, timing validity)
         self._send_new_plan_diagnostics()
         controller.after_output()  # a plan triggered by this state starts now, after the answer
         self._states_seen += 1

@@ -195,6 +195,7 @@ def test_in_real_time_a_trigger_on_the_step_that_took_a_plan_waits_a_step(runs,
     activations = controller.activation_steps[:len(controller.solve_steps) - 1]
     delay = 1 if after_activation_step else 0
     assert len(activations) >= 15
+    assert controller.solve_steps[0] == 1 + delay  # the obstacle is seen at the first step
     assert controller.solve_steps[1:len(activations) + 1] == [k + delay for k in activations]
 
 

@@ -391,7 +391,7 @@ def test_the_planner_process_has_one_thread_and_the_ecus_environment_is_unchange
     execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker="process"),
                                planner, planner.params, planner.settings)
     try:
-        (pid,) = execution._executor._processes
+        pid = execution.planner_pid
         assert os.listdir(f"/proc/{pid}/task") == [str(pid)]
         plan = execution.solve(*_problem(planner, 4.0), previous=None).result()
         assert plan.success
@@ -401,19 +401,68 @@ def test_the_planner_process_has_one_thread_and_the_ecus_environment_is_unchange
     assert os.environ["OPENBLAS_NUM_THREADS"] == "2" and "OMP_NUM_THREADS" not in os.environ
 
 
+def test_the_planner_process_needs_no_thread_in_the_ecu_and_keeps_its_last_plan(planner):
+    """The ECU feeds its planner process over a pipe from its own thread: no thread of the
+    ECU pickles beside its real-time loop (``ProcessPoolExecutor`` had two), and a warm start
+    from the process's own last plan goes back as that plan's id, with the plan it gives the
+    same to the bit as from the plan sent whole."""
+    import copy
+    import ecu.execution as execution_module
+    threads_before = set(threading.enumerate())
+    execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker="process"),
+                               planner, planner.params, planner.settings)
+    sent = []
+    submit = execution._executor.submit
+    execution._executor.submit = lambda fn, *args: sent.append(args) or submit(fn, *args)
+    try:
+        first = execution.solve(*_problem(planner, 4.0), previous=None).result()
+        assert set(threading.enumerate()) == threads_before
+        by_id = execution.solve(*_problem(planner, 6.0), previous=first).result()
+        whole = execution.solve(*_problem(planner, 6.0), previous=copy.deepcopy(first)).result()
+    finally:
+        execution.close()
+    assert sent[1][-1] == execution_module._LastPlan(first.plan_id)
+    assert type(sent[2][-1]) is type(first)  # a copy is not the process's own: sent whole
+    assert first.success and by_id.success and by_id.plan_id != whole.plan_id
+    _same_plan(by_id, whole)
+    np.testing.assert_array_equal(by_id.primal, whole.primal)
+
+
+def test_a_planner_process_that_dies_fails_its_solves_with_its_exit_code(planner):
+    import os
+    import signal
+    execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker="process"),
+                               planner, planner.params, planner.settings)
+    try:
+        os.kill(execution.planner_pid, signal.SIGKILL)
+        execution._executor.process.join(timeout=30.0)
+        solve = execution.solve(*_problem(planner, 4.0), previous=None)
+        with pytest.raises(RuntimeError, match=r"planner process ended \(exit code -9\)"):
+            solve.result()
+        assert solve.ready() and not execution.busy()
+        later = execution.solve(*_problem(planner, 6.0), previous=None)
+        assert later.ready()
+        with pytest.raises(RuntimeError, match="planner process ended"):
+            later.result()
+    finally:
+        started = time.monotonic()
+        execution.close()
+        assert time.monotonic() - started < 30.0
+
+
 def test_closing_terminates_a_planner_process_whose_solve_never_returns(planner):
     """fatrop 1.1.8 once looped for good inside a solve (docs/controller.md, the solver back
     ends): ``close`` must not wait for it. A sleep an hour long stands in for that solve."""
     execution = SolveExecution(ExecutionSettings(ExecutionMode.DEADLINE, worker="process"),
                                planner, planner.params, planner.settings)
-    processes = list(execution._executor._processes.values())
-    assert len(processes) == 1 and processes[0].is_alive()
+    process = execution._executor.process
+    assert process.is_alive() and process.pid == execution.planner_pid
     execution._last_future = execution._executor.submit(time.sleep, 3600.0)
     assert execution.busy()
     started = time.monotonic()
     execution.close(timeout_s=1.0)
     assert time.monotonic() - started < 60.0
-    assert not processes[0].is_alive()
+    assert not process.is_alive()
 
 
 def test_a_planner_thread_whose_solve_never_returns_holds_neither_close_nor_the_exit(tmp_path):

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from bus_tools.host import netns
-from bus_tools.host.timing import (PlannerWatch, child_pids, plan_starved, process_schedstat,
+from bus_tools.host.timing import (PlannerWatch, plan_starved, process_schedstat,
                                    thread_schedstat, verdict)
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
@@ -95,9 +95,6 @@ def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
                               "0.2", "moose-hil-planner-probe"])
     try:
         deadline = time.monotonic() + 10
-        while not child_pids("moose-hil-planner-probe") and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert child_pids("moose-hil-planner-probe") == [child.pid]
         watch = PlannerWatch(child.pid)
         # the child spins until it has had 0.2 s of CPU, however long a busy host takes
         while process_schedstat(child.pid)[0] < 0.2e9 and time.monotonic() < deadline + 20:
@@ -107,6 +104,24 @@ def test_schedstat_counts_cpu_time_and_finds_the_planner_process():
     finally:
         child.kill()
         child.wait()
+
+
+def test_a_task_that_ends_takes_nothing_from_the_planner_watchs_interval(tmp_path,
+                                                                        monkeypatch):
+    """An interval sums the changes of the tasks still there: a thread that ends between two
+    reads no longer subtracts its whole time (waits of -0.03 ms were reported)."""
+    import bus_tools.host.timing as timing
+    main, other = tmp_path / "main", tmp_path / "other"
+    main.write_text("1000000 100000 1\n")
+    other.write_text("5000000 7000000 3\n")
+    monkeypatch.setattr(timing, "_task_schedstat_paths", lambda pid: [str(main), str(other)])
+    watch = PlannerWatch(12345)
+    main.write_text("3000000 400000 2\n")
+    other.write_text("")  # an ended task's read is empty
+    assert watch.interval() == pytest.approx((2.0, 0.3))
+    main.write_text("4000000 400000 3\n")
+    assert watch.interval() == pytest.approx((1.0, 0.0))
+    watch.close()
 
 
 def test_the_planner_watch_keeps_its_files_open_drops_an_ended_thread_and_closes():

@@ -109,75 +109,59 @@ def process_schedstat(pid: int) -> tuple[int, int] | None:
     return (run, wait) if found else None
 
 
-def child_pids(marker: str) -> list[int]:
-    """Processes whose parent is this one and whose command line contains ``marker``."""
-    me = os.getpid()
-    out = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-            ppid = int(stat[stat.rindex(")") + 2:].split()[1])
-            if ppid != me:
-                continue
-            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ")
-        except (OSError, ValueError, IndexError):
-            continue
-        if marker.encode() in cmdline and b"resource_tracker" not in cmdline:
-            out.append(int(entry))
-    return out
-
-
 class PlannerWatch:
     """The run-queue delay and CPU time of the planner process between two plan records.
 
     The 1 kHz loop reads it once per plan, so it keeps each task's ``schedstat`` open and
     reads it with one ``pread``: opening and reading the files by path took 0.9 ms at the
-    median (1.4 ms at most) inside a real-time ECU, where every system call gives the GIL to
-    the process pool's threads that are just sending the plan to the planner, and made the
-    next two commands late at every plan. The tasks are those of the planner process when the
-    watch starts (after its planner is built: its solves run in its main thread); a task that
-    ends is dropped."""
+    median (1.4 ms at most) inside a real-time ECU, where every system call gave the GIL to
+    the process pool's threads then sending the plan to the planner (the ECU has none now:
+    ``ecu.execution``), and made the next two commands late at every plan. The tasks are
+    those of the planner process when the watch starts (after its planner is built: its solves
+    run in its main thread); a task that ends is dropped, and the others' changes still
+    count."""
 
     def __init__(self, pid: int) -> None:
         self.pid = pid
-        self._fds: list[int] = []
+        # each task's file, with its (cpu ns, waited ns) at the previous read: an interval is
+        # the sum of the changes of the tasks still there, so that a task that ends takes
+        # nothing away from it (its whole time dropped out of a sum of totals)
+        self._fds: dict[int, tuple[int, int] | None] = {}
         for path in _task_schedstat_paths(pid) or ():
             try:
-                self._fds.append(os.open(path, os.O_RDONLY))
+                self._fds[os.open(path, os.O_RDONLY)] = None
             except OSError:
                 continue
-        self._last = self._read()
+        self._read()
 
     def _read(self) -> tuple[int, int] | None:
+        """The change since the previous read, in ns, of the tasks still there; None if none
+        is."""
         run = wait = 0
         found = False
-        for fd in list(self._fds):
+        for fd, last in list(self._fds.items()):
             try:
-                task_run, task_wait = _schedstat_fields(os.pread(fd, 128, 0))
+                fields = _schedstat_fields(os.pread(fd, 128, 0))
             except (OSError, ValueError, IndexError):  # the task ended
-                self._fds.remove(fd)
+                del self._fds[fd]
                 os.close(fd)
                 continue
-            run, wait, found = run + task_run, wait + task_wait, True
+            self._fds[fd] = fields
+            found = True
+            if last is not None:
+                run, wait = run + fields[0] - last[0], wait + fields[1] - last[1]
         return (run, wait) if found else None
 
     def interval(self) -> tuple[float, float] | None:
         """(cpu ms, waited ms) since the previous call (or since start), None if unreadable."""
-        now = self._read()
-        if now is None or self._last is None:
-            self._last = now
-            return None
-        cpu, wait = (now[0] - self._last[0]) * 1e-6, (now[1] - self._last[1]) * 1e-6
-        self._last = now
-        return cpu, wait
+        change = self._read()
+        return None if change is None else (change[0] * 1e-6, change[1] * 1e-6)
 
     def close(self) -> None:
         """Close the files it holds."""
         for fd in self._fds:
             os.close(fd)
-        self._fds = []
+        self._fds = {}
 
 
 def plan_starved(missed: bool, solve_ms: float, budget_ms: float, wait_ms: float | None) -> bool:
