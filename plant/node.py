@@ -64,6 +64,12 @@ class PlantSettings:
     """Lockstep: wall time to wait for the answer to one tick before counting a timeout."""
     fallback_after_ms: float = 50.0
     """Real time: no valid command for this much simulated time engages the fallback."""
+    first_answer_wait_ms: float = 2000.0
+    """Real time: how long the plant waits for the ECU's answer to its first state. The clock
+    then starts from that answer (or from the end of the wait), the next state due a tick
+    after it, as if the ECU had been running before: its first step runs each of its paths for the first time, and its answer came too
+    late for the first tick in nearly every run, so the car braked a millisecond later than in
+    lockstep (docs/bus.md, the two timing modes). 0: the clock runs from the first state."""
     announce_period_ms: float = 100.0
     """Period of PLANT_STATUS and the environment frames before the run starts."""
     max_ticks: int = 60_000
@@ -328,6 +334,7 @@ class PlantNode:
         tick_ns = world.tick_ns
         start = time.monotonic_ns()
         fallback_ticks = int(self.settings.fallback_after_ms * 1e6 / tick_ns)
+        first_answer_wait_ns = int(self.settings.first_answer_wait_ms * 1e6)
         while not world.finished(self.settings.until_s_m) and world.tick < self.settings.max_ticks:
             k = world.tick
             self._check_stop()
@@ -342,10 +349,18 @@ class PlantNode:
                 self._send_status("running")
             self._send_state()
             # take what arrived meanwhile, up to the next deadline minus the integration time
-            for decoded in self.nb.recv_until(deadline + tick_ns - INTEGRATION_MARGIN_NS):
+            window_end = deadline + tick_ns - INTEGRATION_MARGIN_NS
+            first_wait = k == 0 and first_answer_wait_ns > 0
+            if first_wait:
+                window_end = max(window_end, time.monotonic_ns() + first_answer_wait_ns)
+            for decoded in self.nb.recv_until(window_end):
                 self._handle(decoded)
                 if self._last_command_tick == k:
                     break
+            if first_wait:
+                # the clock starts from the first answer: the next state is due a tick after
+                # it (PlantSettings.first_answer_wait_ms)
+                start = deadline = time.monotonic_ns()
             if k % PERCEPTION_PERIOD_TICKS == 0:
                 # after this tick's command (or its window), not before the state: sent first,
                 # the obstacle and road frames took their time from the ECU's window to answer,

@@ -177,14 +177,16 @@ def realtime_run(tmp_path: Path, name: str, *extra: str) -> tuple[dict, str]:
 def test_in_real_time_the_perception_frames_follow_the_command_of_their_tick(tmp_path):
     """The plant sends a tick's ENV frames after the ECU_COMMAND that answers its state (or
     after the cut-off when that command is late), so that they never shorten the ECU's window
-    to answer (docs/bus.md, timing validity). The log holds the frames in the order they came."""
+    to answer (docs/bus.md, timing validity). Its clock starts from the answer to its first
+    state (``PlantSettings.first_answer_wait_ms``): before, the ECU's first answer came after
+    the next state in nearly every run. The log holds the frames in the order they came."""
     from bus_tools.can.codec import load_database
     from bus_tools.can.framelog import read_log
     log = tmp_path / "bus.log"
     summary, _ = realtime_run(tmp_path, "perception", "--candump", str(log))
     db = load_database()
     names = {m.frame_id: m.name for m in db.messages}
-    state_ticks, answered, env_after_answer = set(), set(), []
+    state_ticks, answered, env_after_answer, order = set(), set(), [], []
     for frame in read_log(log):
         name = names.get(frame.arbitration_id)
         if name not in ("PLANT_STATE", "ECU_COMMAND", "ENV_OBSTACLE"):
@@ -192,8 +194,10 @@ def test_in_real_time_the_perception_frames_follow_the_command_of_their_tick(tmp
         signals = db.get_message_by_name(name).decode(frame.data, decode_choices=False)
         if name == "PLANT_STATE":
             state_ticks.add(int(signals["tick"]))
+            order.append(("state", int(signals["tick"]), frame.timestamp))
         elif name == "ECU_COMMAND":
             answered.add(int(signals["tick_answered"]))
+            order.append(("command", int(signals["tick_answered"]), frame.timestamp))
         else:
             tick = int(signals["measured_tick"])
             env_after_answer.append((tick, tick in state_ticks, tick in answered))
@@ -206,6 +210,10 @@ def test_in_real_time_the_perception_frames_follow_the_command_of_their_tick(tmp
     late_fraction = summary["bus"]["late_commands"] / summary["ticks"]
     followed = sum(after_answer for _, after_answer in run_env)
     assert followed >= len(run_env) * (0.9 - 5 * late_fraction), (followed, late_fraction)
+    # the first answer, then the next state a tick after it (not a tick after the first state)
+    first_answer = next(t for kind, tick, t in order if (kind, tick) == ("command", 0))
+    second_state = next(t for kind, tick, t in order if (kind, tick) == ("state", 1))
+    assert second_state - first_answer > 0.8e-3, order[:6]
 
 
 def _machine_busy_s() -> float:

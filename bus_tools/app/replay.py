@@ -13,7 +13,8 @@ Which tick a recorded command acts on:
   timed out and engaged its fallback at k. A lockstep recording replays to the bit.
 - realtime: the plant takes commands until its deadline of k + 1 minus the integration margin,
   or until the one answering k. The deadlines are estimated from the log's own timestamps (the
-  earliest state frame against its tick). Where that leaves it open (a command logged near a
+  earliest state frame against its tick, from tick 1 on: the clock starts from the answer to
+  the first state, ``PlantSettings.first_answer_wait_ms``). Where that leaves it open (a command logged near a
   cut-off; a plant behind its clock, which reads nothing more once past its cut-off), every
   reading up to ``AMBIGUITY_S`` past the cut-off is tried and the one that reproduces the next
   recorded state is taken (``ambiguous_ticks_resolved``). Successive commands differ by
@@ -215,7 +216,12 @@ def replay(log_path: str | Path, scenario: Scenario, mode: str | None = None,
         if tick in states:
             next_order = min(next_order, states[tick].order)
         state_order_after[tick - 1] = next_order
-    start_s = min((st.timestamp - t * tick_s for t, st in states.items()), default=None)
+    # the clock from tick 1 on: in real time it starts from the answer to the first state
+    # (PlantSettings.first_answer_wait_ms), so tick 0's cut-off falls after that answer
+    start_s = min((st.timestamp - t * tick_s for t, st in states.items() if t > 0),
+                  default=None)
+    if start_s is None:
+        start_s = min((st.timestamp for st in states.values()), default=None)
     cutoff_s = tick_s - INTEGRATION_MARGIN_NS * 1e-9
     fallback_ticks = int(settings.fallback_after_ms * 1e-3 / tick_s)
     window = _Window(commands)
