@@ -571,8 +571,8 @@ class Controller:
 
     def after_output(self) -> None:
         """With ``ExecutionSettings.defer_trigger``: start the plan that this step's sample
-        triggered; in real time, when this step took a plan, after the next step's output
-        instead (``ExecutionSettings.trigger_after_activation_step``)."""
+        triggered; in real time, when this step took a plan or detected the obstacle, after
+        the next step's output instead (``ExecutionSettings.trigger_after_activation_step``)."""
         if self._trigger_waits_a_step:
             self._trigger_waits_a_step = False
             return

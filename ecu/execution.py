@@ -28,6 +28,7 @@ import logging
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -292,9 +293,6 @@ class _PipeFuture:
             self._process.receive_ready()
         return self._finished
 
-    def cancelled(self) -> bool:
-        return self._finished and isinstance(self._value, concurrent.futures.CancelledError)
-
     def result(self, timeout: float | None = None):
         """The call's result, waiting up to ``timeout`` s (None: for good) for its reply."""
         if not self._finished:
@@ -396,7 +394,6 @@ class _PlannerProcess:
 
     def receive_until(self, future: _PipeFuture, timeout_s: float | None) -> None:
         """Read replies until ``future`` has its own, or ``timeout_s`` has passed."""
-        import time
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not future._finished and self._pending:
             remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)

@@ -67,9 +67,10 @@ class PlantSettings:
     first_answer_wait_ms: float = 2000.0
     """Real time: how long the plant waits for the ECU's answer to its first state. The clock
     then starts from that answer (or from the end of the wait), the next state due a tick
-    after it, as if the ECU had been running before: its first step runs each of its paths for the first time, and its answer came too
-    late for the first tick in nearly every run, so the car braked a millisecond later than in
-    lockstep (docs/bus.md, the two timing modes). 0: the clock runs from the first state."""
+    after it, as if the ECU had been running before: its first step runs each of its paths
+    for the first time, and its answer came too late for the first tick in nearly every run,
+    so the car braked a millisecond later than in lockstep (docs/bus.md, the two timing
+    modes). 0: the clock runs from the first state."""
     announce_period_ms: float = 100.0
     """Period of PLANT_STATUS and the environment frames before the run starts."""
     max_ticks: int = 60_000
