@@ -23,7 +23,7 @@ import math
 import os
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import casadi as ca
@@ -94,6 +94,12 @@ class PlannerParams:
 
 
 BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
+RESCUE_BACKENDS = ("fatrop", "ipopt")
+"""``SolverSettings.rescue_backend``."""
+POLISH_IPOPT_OPTIONS = {"mu_init": 1e-6, "bound_push": 1e-8, "bound_frac": 1e-8}
+"""``rescue_backend = "ipopt"``: IPOPT's options beside its defaults, so that it starts at
+fatrop's last iterate (pushed at most 1e-8 into the bounds) with a barrier already small,
+instead of moving away from it under IPOPT's default mu_init 0.1."""
 RESCUE_REBALANCE_RATIO = 10.0
 """``SolverSettings.rescue_balance``: a rescued plan is solved once more at its own objective
 balance when that is more than this many times the one it was rescued at."""
@@ -136,7 +142,17 @@ class SolverSettings:
     """fatrop with ``rescue``: the first attempt's iteration limit (converged plans of the four
     scenarios take at most about 80 from a warm start)."""
     rescue_mu_init: float = 0.1
-    """fatrop with ``rescue``: the second attempt's initial barrier parameter."""
+    """fatrop with ``rescue`` by fatrop: the second attempt's initial barrier parameter."""
+    rescue_backend: str = "fatrop"
+    """fatrop with ``rescue``: who makes the second attempt. ``fatrop``: fatrop again from the
+    same start, with ``rescue_mu_init`` and ``rescue_balance``. ``ipopt``: plain IPOPT (its
+    defaults, as the ``ipopt`` back end) from the first attempt's last iterate, with a small
+    initial barrier (``POLISH_IPOPT_OPTIONS``), so that it finishes from that point instead of
+    starting over, within ``first_max_iter`` iterations: fatrop's plans then fail where plain
+    IPOPT's do (in process), but a rescue takes longer in real time, where the paper's right
+    turn then misses its plan at s = 28 m. fatrop stalls on plans that need mu > mu_hat with
+    a feasible iterate and duals it does not converge; IPOPT finishes from there in 18-35
+    iterations (docs/controller.md, solver back ends)."""
     rescue_balance: bool = True
     """fatrop with ``rescue``, the paper's problem (not the best-effort one): where the first
     attempt stopped with the friction slack's term c_mu (mu - mu_hat)^2 above the sum of w
@@ -465,9 +481,13 @@ class MotionPlanner:
     """The NLP (12), built once; ``solve`` returns a ``Plan``."""
 
     def __init__(self, params: PlannerParams = PlannerParams(),
-                 settings: SolverSettings = SolverSettings()) -> None:
+                 settings: SolverSettings = SolverSettings(), *,
+                 ipopt_options: dict | None = None) -> None:
+        """``ipopt_options``: IPOPT options beside the back end's own (the rescue's polisher,
+        ``SolverSettings.rescue_backend``)."""
         self.params = params
         self.settings = settings
+        self._ipopt_options = dict(ipopt_options or {})
         self._build()
         self._next_id = 1
 
@@ -487,6 +507,17 @@ class MotionPlanner:
         compiler = self._jit_compiler()
         self.jit = compiler is not None
         self._rescue_attempt = self._mu_per_stage and self.settings.rescue
+        if self.settings.rescue_backend not in RESCUE_BACKENDS:
+            raise ValueError(f"rescue backend {self.settings.rescue_backend!r}: expected one "
+                             f"of {', '.join(RESCUE_BACKENDS)}")
+        # rescue_backend "ipopt": plain IPOPT's own planner, which finishes from fatrop's point
+        # within as many iterations as fatrop's first attempt had (a bounded rescue)
+        self._polisher = (MotionPlanner(self.params, replace(
+                              self.settings, backend="ipopt", jit=False,
+                              max_iter=self.settings.first_max_iter),
+                              ipopt_options=POLISH_IPOPT_OPTIONS)
+                          if self._rescue_attempt and self.settings.rescue_backend == "ipopt"
+                          else None)
         self._first_max_iter = (self.settings.first_max_iter if self._rescue_attempt
                                 else self.settings.max_iter)
         hard = self._build_nlp(False, compiler)
@@ -622,7 +653,7 @@ class MotionPlanner:
         name = "motion_planner_soft" if soft else "motion_planner"
         solver = self._nlpsol(plugin, nlp, options, compiler, name)
         rescue_solver = None
-        if self._rescue_attempt:
+        if self._rescue_attempt and self._polisher is None:
             rescue = self._solver_options(equality)
             rescue["fatrop"]["mu_init"] = self.settings.rescue_mu_init
             rescue["fatrop"]["tol_acceptable"] = options["fatrop"]["tol_acceptable"]
@@ -696,6 +727,7 @@ class MotionPlanner:
             if st.warm_start:
                 ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                               "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
+        ipopt.update(self._ipopt_options)
         return {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
 
     def warm_up(self) -> None:
@@ -705,6 +737,8 @@ class MotionPlanner:
         self.solve(0.0, np.array([0.0, 0.0, 400.0]), np.zeros(n + 1), np.full(n + 1, -2.5),
                    np.full(n + 1, 2.5))
         self._next_id = 1
+        if self._polisher is not None:  # fatrop converged there: IPOPT's first call apart
+            self._polisher.warm_up()
 
     # -- one plan ------------------------------------------------------------------------------
     def node_positions(self, start_s_m: float) -> np.ndarray:
@@ -776,12 +810,14 @@ class MotionPlanner:
 
     def solve(self, start_s_m: float, start_state: np.ndarray, kappa: np.ndarray,
               emin: np.ndarray, emax: np.ndarray, previous: Plan | None = None,
-              best_effort: bool | None = None) -> Plan:
+              best_effort: bool | None = None, guess: Plan | None = None) -> Plan:
         """Solve (12) from ``start_state`` = [e, sigma, w] at ``start_s_m``; ``kappa``, ``emin``,
         ``emax`` at the N + 1 nodes. Warm-started from ``previous`` when given and allowed.
         With ``SolverSettings.best_effort`` and a start that already violates (12c)
         (``start_violation_m``), the best-effort problem is solved instead (``Plan.best_effort``);
-        ``best_effort`` True/False chooses the problem regardless of the start."""
+        ``best_effort`` True/False chooses the problem regardless of the start. ``guess``: a
+        plan from this start, of either layout, whose primal is the start point instead
+        (the rescue's polisher)."""
         p = self.params
         start_state = np.asarray(start_state, dtype=float).copy()
         if outside_particle_model(start_state):
@@ -829,7 +865,11 @@ class MotionPlanner:
         args = {"lbx": lbx, "ubx": ubx, "lbg": nlp.lbg, "ubg": nlp.ubg,
                 "p": np.concatenate(parameters)}
         warm = previous is not None and previous.primal is not None and self.settings.warm_start
-        if warm and previous.best_effort == soft:
+        if guess is not None:
+            x0 = self._primal_from_plan(nlp, guess, start_s_m)
+            x0[nlp.ix[0]] = start_state
+            args["x0"] = np.clip(x0, lbx, ubx)
+        elif warm and previous.best_effort == soft:
             x0 = self._shifted(previous, start_s_m, previous.primal, nlp)
             x0[nlp.ix[0]] = start_state
             args["x0"] = np.clip(x0, lbx, ubx)
@@ -854,6 +894,9 @@ class MotionPlanner:
         sol, z, status, success, violation, iterations, solve_s = self._attempt(
             nlp.solver, args, lbx, ubx, self._first_max_iter, nlp)
         attempts = 1
+        if not success and self._polisher is not None:
+            return self._polished(start_s_m, start_state, kappa, emin, emax, soft, nlp, z,
+                                  status, iterations, solve_s)
         if not success and nlp.rescue_solver is not None:
             balance = (self.objective_balance(z, nlp)
                        if self.settings.rescue_balance and not soft else 1.0)
@@ -901,6 +944,29 @@ class MotionPlanner:
         log.debug("plan %d at s=%.2f: %s in %.1f ms, %d it, mu=%.4f%s", plan.plan_id, start_s_m,
                   status, solve_s * 1e3, plan.iterations, plan.mu,
                   f", best effort: (12c) violated by {bound_violation:.3f} m" if soft else "")
+        return plan
+
+    def _polished(self, start_s_m: float, start_state: np.ndarray, kappa: np.ndarray,
+                  emin: np.ndarray, emax: np.ndarray, soft: bool, nlp: "_Nlp", z: np.ndarray,
+                  status: str, iterations: int, solve_s: float) -> Plan:
+        """``rescue_backend = "ipopt"``: plain IPOPT finishes the plan from fatrop's last
+        iterate ``z``. The plan is IPOPT's, with fatrop's layout kept for the next warm start
+        and the iterations and time of both attempts."""
+        first = Plan(plan_id=0, start_s_m=start_s_m, s_nodes=self.node_positions(start_s_m),
+                     e=z[nlp.ix[:, 0]], sigma=z[nlp.ix[:, 1]], w=z[nlp.ix[:, 2]],
+                     av=z[nlp.iu[:, 0]], a_perp=z[nlp.iu[:, 1]],
+                     mu=float(z[nlp.imu[0]]) + self._mu_offset, objective=math.nan,
+                     status=status, success=False, iterations=iterations, solve_s=solve_s)
+        log.info("plan at s=%.2f: fatrop stopped after %d iterations (%s); IPOPT finishes it",
+                 start_s_m, iterations, status)
+        polished = self._polisher.solve(start_s_m, start_state, kappa, emin, emax,
+                                        best_effort=soft, guess=first)
+        primal = self._primal_from_plan(nlp, polished, start_s_m)
+        primal[nlp.ix[0]] = polished.start_state
+        plan = replace(polished, plan_id=self._next_id, iterations=iterations
+                       + polished.iterations, solve_s=solve_s + polished.solve_s, attempts=2,
+                       primal=primal, lam_x=None, lam_g=None)
+        self._next_id += 1
         return plan
 
     def objective_balance(self, z: np.ndarray, nlp: "_Nlp | None" = None) -> float:

@@ -44,6 +44,15 @@ def test_run_help_has_the_contract_options():
         assert option in out
 
 
+@pytest.mark.parametrize("command", ["run", "ecu"])
+def test_a_rescue_without_fatrop_is_refused_by_name(command):
+    proc = moose(command, "--planner-backend", "ipopt", "--planner-rescue", "ipopt")
+    assert proc.returncode == 1
+    assert "error: --planner-rescue ipopt: only with --planner-backend fatrop or auto" in \
+        proc.stderr
+    assert "it is ipopt" in proc.stderr
+
+
 def test_scenarios_lists_the_builtins():
     out = moose("scenarios").stdout
     for name in ("straight", "left", "right", "moving"):

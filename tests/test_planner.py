@@ -110,7 +110,8 @@ def test_compiled_fatrop_plans_equal_the_interpreted_ones(tmp_path, monkeypatch)
 def test_fatrop_rescue_solves_again_with_a_larger_barrier_when_the_first_attempt_stalls():
     from ecu.planner import SolverSettings
     # a first attempt capped at 5 iterations cannot converge: the rescue attempt must
-    quick = MotionPlanner(settings=SolverSettings(backend="fatrop", first_max_iter=5))
+    quick = MotionPlanner(settings=SolverSettings(backend="fatrop", first_max_iter=5,
+                                                  rescue_backend="fatrop"))
     plan = solve(quick, 2.0, np.array([0.0, 0.0, 24.0**2]), obstacle=MOOSE)
     assert plan.attempts == 2 and plan.success
     assert plan.iterations > 5
@@ -431,8 +432,10 @@ def test_fatrops_rescue_balanced_to_the_friction_term_converges_where_plain_fatr
     road = RoadKnowledge((0.0,), (0.004,), 2.5, -2.5)
     moose = ObstacleKnowledge(17.0, 19.0, 1.3, 0.0, 0.0)
     start = np.array([0.534, 0.119, 411.9])
-    balanced = solve(_planner_of("fatrop"), 14.0, start, road, moose)
-    plain_planner = MotionPlanner(P, SolverSettings(backend="fatrop", rescue_balance=False))
+    balanced = solve(MotionPlanner(P, SolverSettings(backend="fatrop", rescue_backend="fatrop")),
+                     14.0, start, road, moose)
+    plain_planner = MotionPlanner(P, SolverSettings(backend="fatrop", rescue_backend="fatrop",
+                                                    rescue_balance=False))
     plain = solve(plain_planner, 14.0, start, road, moose)
     assert plan_is_usable(balanced) and balanced.attempts >= 2, balanced.status
     assert balanced.max_violation <= 1e-6
@@ -440,3 +443,57 @@ def test_fatrops_rescue_balanced_to_the_friction_term_converges_where_plain_fatr
     assert balanced.objective == pytest.approx(plain.objective, rel=1e-3)
     assert balanced.mu == pytest.approx(plain.mu, rel=1e-3)
     assert balanced.mu > 5.0  # beyond any tyre: the friction refusal's case, not the car's
+
+
+def _robust_first_plan_at_70_kmh(planner: MotionPlanner):
+    """`robust`'s first plan at detection: 70 km/h, the moose 14 m ahead at edge 1.8 m, a
+    straight road of half width 2.5 m (from a goals-grid cell's closed loop). It needs mu
+    1.105: plain IPOPT solves it in 94 iterations; fatrop stalls in both its attempts."""
+    moose = ObstacleKnowledge(14.0, 16.0, 1.8, 0.0, 0.0)
+    return solve(planner, 0.0, np.array([0.0, 0.0, (70 / 3.6) ** 2]), obstacle=moose)
+
+
+@functools.lru_cache(maxsize=None)
+def _robust_planner(backend: str, rescue_backend: str = "fatrop") -> MotionPlanner:
+    from ecu.variants import controller_settings
+    return MotionPlanner(controller_settings("robust").planner,
+                         SolverSettings(backend=backend, rescue_backend=rescue_backend))
+
+
+@pytest.mark.slow
+def test_ipopt_finishes_a_plan_from_fatrops_last_iterate_where_fatrop_stalls():
+    ipopt = _robust_first_plan_at_70_kmh(_robust_planner("ipopt"))
+    stalled = _robust_first_plan_at_70_kmh(_robust_planner("fatrop"))
+    polisher = _robust_planner("fatrop", "ipopt")
+    polished = _robust_first_plan_at_70_kmh(polisher)
+    assert plan_is_usable(ipopt) and ipopt.mu > 1.1
+    assert not plan_is_usable(stalled) and stalled.attempts == 2
+    assert plan_is_usable(polished), polished.status
+    assert polished.attempts == 2 and polished.iterations > SolverSettings().first_max_iter
+    # the plan plain IPOPT makes from its own start (the same local optimum)
+    assert polished.objective == pytest.approx(ipopt.objective, rel=1e-6)
+    assert polished.mu == pytest.approx(ipopt.mu, rel=1e-6)
+    np.testing.assert_allclose(polished.e, ipopt.e, atol=1e-4)
+    # kept in fatrop's layout: the next plan warm-starts from it
+    assert polished.primal.shape == stalled.primal.shape and polished.lam_x is None
+    state = predict_start_state(polisher.params, polished, STRAIGHT.kappa_at, 0.0,
+                                polished.start_state, 1.0)
+    moose = ObstacleKnowledge(14.0, 16.0, 1.8, 0.0, 0.0)
+    following = solve(polisher, 1.0, state, obstacle=moose, previous=polished)
+    assert plan_is_usable(following), following.status
+
+
+@pytest.mark.slow
+def test_the_rescue_backend_changes_nothing_where_fatrops_first_attempt_converges():
+    state = np.array([0.0, 0.0, 24.0**2])
+    plans = [solve(_robust_planner("fatrop", rescue), 2.0, state, obstacle=MOOSE)
+             for rescue in ("fatrop", "ipopt")]
+    assert all(plan.attempts == 1 and plan_is_usable(plan) for plan in plans)
+    assert plans[0].objective == plans[1].objective
+    assert plans[0].iterations == plans[1].iterations
+    np.testing.assert_array_equal(plans[0].primal, plans[1].primal)
+
+
+def test_an_unknown_rescue_backend_is_refused_by_name():
+    with pytest.raises(ValueError, match="rescue backend 'snopt'"):
+        MotionPlanner(P, SolverSettings(backend="fatrop", rescue_backend="snopt"))

@@ -315,3 +315,32 @@ def test_judged_from_the_car_robust_takes_no_plan_beyond_the_tyres_lateral_peak(
     assert uncapped["max_past_edge_m"] > 2.0
     assert capped["max_past_edge_m"] < 2.0
     assert capped["end_reason"].startswith(("nearly stopped", "end_s"))
+
+
+def test_robust_planned_by_fatrop_passes_where_ipopt_finishes_the_plans_fatrop_stalls_on():
+    """70 km/h, a moose walking off the road at 1 m/s 14 m ahead at edge 1.8 m, a straight
+    road of half width 2.5 m (a goals-grid cell; docs/controller.md, solver back ends). The
+    first plans need mu 1.10-1.24: fatrop stalls on them in both its attempts, and the car,
+    braking straight without a plan, hits the moose. With IPOPT finishing each stalled plan
+    from fatrop's last iterate (``SolverSettings.rescue_backend = "ipopt"``) it passes as
+    with plain IPOPT."""
+    from ecu.planner import SolverSettings
+    cell = _cell(70.0, 14.0, 1.8, 2.5)
+    scenario = replace(cell, obstacle=replace(cell.obstacle, speed_mps=1.0))
+    robust = controller_settings("robust")
+
+    def run(**solver):
+        return run_closed_loop(scenario, replace(robust, solver=SolverSettings(**solver)),
+                               keep_trace=False)
+
+    ipopt = run(backend="ipopt").summary
+    stalled = run(backend="fatrop", rescue_backend="fatrop")
+    finished = run(backend="fatrop", rescue_backend="ipopt")
+    assert not ipopt["collision"] and not ipopt["off_road"]
+    assert stalled.summary["collision"]
+    assert not stalled.controller.records[0].success
+    assert not finished.summary["collision"] and not finished.summary["off_road"]
+    first = finished.controller.records[0]
+    assert first.success and first.iterations > SolverSettings().first_max_iter
+    assert finished.summary["min_obstacle_clearance_m"] == pytest.approx(
+        ipopt["min_obstacle_clearance_m"], abs=0.01)

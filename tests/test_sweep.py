@@ -687,6 +687,46 @@ def test_the_predictive_obstacle_reaches_the_planning_runs_only():
         parse_spec({"base": "moving", "run": {"predictive_obstacle": "yes"}})
 
 
+def test_the_planner_rescue_reaches_the_solver_and_is_validated():
+    from bus_tools.app.campaign.runner import _settings
+    axes = {"initial_speed_kmh": [80.0]}
+    run = {"controller": ["robust"], "planner_backend": "fatrop"}
+    plain = grid_cases(parse_spec({"base": "straight", "axes": axes, "run": run}))[0]
+    rescued = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                     "run": {**run, "planner_rescue": "ipopt"}}))[0]
+    same = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                  "run": {**run, "planner_rescue": "fatrop"}}))[0]
+    assert _settings(rescued).solver.rescue_backend == "ipopt"
+    assert _settings(plain).solver.rescue_backend == "fatrop"
+    # another run (its key); the default keeps the keys of earlier sweeps
+    assert rescued.run_key != plain.run_key and same.run_key == plain.run_key
+    assert rescued.run_options()[-2:] == ["--planner-rescue", "ipopt"]
+    assert "--planner-rescue" not in plain.run_options()
+    with pytest.raises(SweepSpecError, match=r"run.planner_rescue: expected one of fatrop, "
+                                             r"ipopt, got 'snopt'"):
+        parse_spec({"base": "straight", "run": {**run, "planner_rescue": "snopt"}})
+    with pytest.raises(SweepSpecError, match=r"run.planner_rescue: only with planner_backend = "
+                                             r"\"fatrop\""):
+        parse_spec({"base": "straight", "run": {"planner_rescue": "ipopt"}})
+
+
+@pytest.mark.slow
+def test_a_sweep_planned_by_fatrop_with_ipopts_rescue_passes_where_fatrops_collides():
+    """The goals cell where fatrop stalls on `robust`'s first plans (docs/controller.md, the
+    rescue by IPOPT): 70 km/h, a walking moose 14 m ahead at edge 1.8 m, straight, 2.5 m."""
+    from bus_tools.app.campaign.runner import run_case
+    axes = {"initial_speed_kmh": [70.0], "obstacle.from_s_m": [14.0], "obstacle.edge_m": [1.8],
+            "obstacle.speed_mps": [1.0], "road_half_width_m": [2.5]}
+    run = {"controller": ["robust"], "planner_backend": "fatrop"}
+    rows = {rescue: run_case(grid_cases(parse_spec(
+                {"base": "straight", "axes": axes,
+                 "run": {**run, "planner_rescue": rescue}}))[0])
+            for rescue in ("fatrop", "ipopt")}
+    assert rows["fatrop"]["collision"] and not rows["fatrop"]["safe"]
+    assert rows["ipopt"]["safe"], rows["ipopt"]
+    assert rows["ipopt"]["plans_failed"] < rows["fatrop"]["plans_failed"]
+
+
 # -- the time limit ---------------------------------------------------------------------------
 def test_the_time_limit_is_validated_and_is_not_part_of_a_run():
     axes = {"initial_speed_kmh": [80.0]}

@@ -102,6 +102,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
         ecu_cmd = [*self_command(), *debug, "ecu", *bus_args, *secoc_args, *rt_args,
                    "--trace", str(ecu_trace),
                    "--plans", str(plans_file), "--planner-backend", args.planner_backend,
+                   "--planner-rescue", args.planner_rescue,
                    "--report", str(ecu_report), *rec_args_ecu]
         if args.faults:
             ecu_cmd += ["--faults", args.faults]

@@ -92,6 +92,11 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                         help="NLP back end (ipopt: the paper's plain IPOPT; auto, the default: "
                              "ipopt in lockstep, fatrop in real time, where plain IPOPT misses "
                              "its 2 m budgets on small machines)")
+    parser.add_argument("--planner-rescue", default="fatrop", choices=("fatrop", "ipopt"),
+                        help="fatrop: who solves a plan again where fatrop's first attempt did "
+                             "not converge (fatrop, the default: fatrop from the same start; "
+                             "ipopt: plain IPOPT from fatrop's last iterate, as safe as plain "
+                             "IPOPT in lockstep, but slower in real time; docs/controller.md)")
     parser.add_argument("--predictive-obstacle", action="store_true",
                         help="plan with the obstacle edge where it will be (default: observed)")
     parser.add_argument("--controller", default="paper", choices=controller_kinds(),
@@ -106,6 +111,15 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                              "mu_hat while the plan in use still clears the moose (default "
                              "0.01; off: use every solved plan, as the paper; "
                              "docs/controller.md, the safety net)")
+
+
+def planner_rescue(args) -> str:
+    """``--planner-rescue``, checked against the back end: the rescue is fatrop's."""
+    if args.planner_rescue != "fatrop" and args.planner_backend not in ("auto", "fatrop"):
+        raise CliError(f"--planner-rescue {args.planner_rescue}: only with --planner-backend "
+                       f"fatrop or auto (the rescue is fatrop's), and it is "
+                       f"{args.planner_backend}")
+    return args.planner_rescue
 
 
 def friction_excess(args) -> tuple[bool, float | None]:

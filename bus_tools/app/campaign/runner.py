@@ -85,7 +85,9 @@ def _settings(case: Case):
     from ecu.controller import ControllerSettings
     from ecu.planner import SolverSettings
     from ecu.variants import controller_settings
-    base = replace(ControllerSettings(), solver=SolverSettings(backend=case.planner_backend),
+    base = replace(ControllerSettings(),
+                   solver=SolverSettings(backend=case.planner_backend,
+                                         rescue_backend=case.planner_rescue),
                    predictive_obstacle=case.predictive_obstacle)
     settings = controller_settings(case.controller, case.mu_hat, base)
     if case.friction_excess is not None:  # "off": every solved plan, as the paper

@@ -60,10 +60,12 @@ AXES: dict[str, str] = {
 """Every axis a sweep may name, with its meaning (the spec's keys, as written)."""
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
-RUN_KEYS = {"controller", "mode", "planner_backend", "faults", "friction_excess",
-            "predictive_obstacle", "time_limit_s"}
+RUN_KEYS = {"controller", "mode", "planner_backend", "planner_rescue", "faults",
+            "friction_excess", "predictive_obstacle", "time_limit_s"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
+PLANNER_RESCUES = ("fatrop", "ipopt")
+"""``[run] planner_rescue``: ``SolverSettings.rescue_backend`` (fatrop only)."""
 MAX_RUNS = 200_000
 TIME_LIMIT_S = 600.0
 """A run's wall-time limit when the spec gives none (runs take seconds; a run still going
@@ -109,6 +111,9 @@ class SweepSpec:
     two processes over a private bus of their own per run)."""
     planner_backend: str = "ipopt"
     """The NLP back end (the paper's plain IPOPT by default)."""
+    planner_rescue: str = "fatrop"
+    """With ``planner_backend = "fatrop"``: who solves a plan again where fatrop's first
+    attempt did not converge (``SolverSettings.rescue_backend``)."""
     faults: str | None = None
     """Bus mode only: ``moose-hil run --faults`` for every run (seeded per run)."""
     friction_excess: float | str | None = None
@@ -149,6 +154,8 @@ class Case:
     mu_hat: float
     """The ECU's friction estimate for this run."""
     planner_backend: str = "ipopt"
+    planner_rescue: str = "fatrop"
+    """fatrop's rescue (``SolverSettings.rescue_backend``)."""
     faults: str | None = None
     friction_excess: float | str | None = None
     """``paper`` and ``robust`` runs: ``--friction-excess`` (a fraction of mu_hat, or ``"off"``;
@@ -166,6 +173,8 @@ class Case:
         """The ``moose-hil run`` options that give this run's ECU and faults."""
         options = ["--controller", self.controller, "--mu-hat", repr(self.mu_hat),
                    "--planner-backend", self.planner_backend]
+        if self.planner_rescue != "fatrop":
+            options += ["--planner-rescue", self.planner_rescue]
         if self.faults:
             options += ["--faults", f"{self.faults},seed={self.seed}"]
         if self.friction_excess is not None:
@@ -185,6 +194,8 @@ class Case:
             identity["friction_excess"] = self.friction_excess
         if self.predictive_obstacle:
             identity["predictive_obstacle"] = True
+        if self.planner_rescue != "fatrop":
+            identity["planner_rescue"] = self.planner_rescue
         text = json.dumps(identity, sort_keys=True, default=repr)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -312,6 +323,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
     raw_run = data.get("run", {})
     controllers: tuple[str, ...] = ("paper",)
     mode, backend, faults, friction_excess = "in-process", "ipopt", None, None
+    rescue = "fatrop"
     time_limit_s = TIME_LIMIT_S
     if not isinstance(raw_run, dict):
         errors.append(f"{source}: run: expected a table [run], got {raw_run!r}")
@@ -346,6 +358,14 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
         if backend not in PLANNER_BACKENDS:
             errors.append(f"{source}: run.planner_backend: expected one of "
                           f"{', '.join(PLANNER_BACKENDS)}, got {backend!r}")
+    if "planner_rescue" in raw_run:
+        rescue = raw_run["planner_rescue"]
+        if rescue not in PLANNER_RESCUES:
+            errors.append(f"{source}: run.planner_rescue: expected one of "
+                          f"{', '.join(PLANNER_RESCUES)}, got {rescue!r}")
+        elif backend != "fatrop":
+            errors.append(f"{source}: run.planner_rescue: only with planner_backend = "
+                          f"\"fatrop\" (the rescue is fatrop's), and it is {backend!r}")
     if "faults" in raw_run:
         faults = raw_run["faults"]
         if not isinstance(faults, str) or not faults:
@@ -389,7 +409,8 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
     if errors:
         raise SweepSpecError("invalid sweep:\n  " + "\n  ".join(errors))
     spec = SweepSpec(name=name, base=base, base_scenario=base_scenario, seed=seed, axes=axes,
-                     controllers=controllers, mode=mode, planner_backend=backend, faults=faults,
+                     controllers=controllers, mode=mode, planner_backend=backend,
+                     planner_rescue=rescue, faults=faults,
                      friction_excess=friction_excess, predictive_obstacle=predictive,
                      time_limit_s=time_limit_s, search=search, source=data)
     count = len(spec.cells()) * len(controllers)
@@ -476,6 +497,7 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
     return Case(index=index, values=values, controller=controller, mode=spec.mode,
                 seed=spec.seed, base=spec.base, scenario_toml=scenario_to_toml(scenario, header),
                 mu_hat=mu_hat_for(values), planner_backend=spec.planner_backend,
+                planner_rescue=spec.planner_rescue,
                 faults=spec.faults, search_cell=search_cell, search_step=search_step,
                 friction_excess=spec.friction_excess if controller != "aeb" else None,
                 predictive_obstacle=spec.predictive_obstacle and controller != "aeb",

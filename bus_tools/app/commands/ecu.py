@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from ..options import (CliError, add_bus_options, add_busy_poll_option, add_controller_options,
-                       add_log_option, busy_poll_us, friction_excess,
+                       add_log_option, busy_poll_us, friction_excess, planner_rescue,
                        add_recording_options, add_secoc_options, bus_config, open_frame_log,
                        recorder_for, save_npz, secoc_config, write_json)
 
@@ -27,7 +27,8 @@ def cmd_ecu(args) -> int:
     try:
         controller = controller_settings(
             args.controller, args.mu_hat,
-            replace(ControllerSettings(), solver=SolverSettings(backend=backend),
+            replace(ControllerSettings(),
+                    solver=SolverSettings(backend=backend, rescue_backend=planner_rescue(args)),
                     predictive_obstacle=args.predictive_obstacle))
     except VariantError as exc:
         raise CliError(str(exc)) from exc

@@ -9,7 +9,7 @@ import os
 import sys
 
 from ..options import (CliError, add_bus_options, add_busy_poll_option, add_controller_options,
-                       add_log_option, busy_poll_us, friction_excess,
+                       add_log_option, busy_poll_us, friction_excess, planner_rescue,
                        add_recording_options, add_secoc_options, bus_config, log_paths)
 from ..launcher import call_forwarding_interrupt, launch, self_command
 
@@ -20,6 +20,7 @@ def cmd_run(args) -> int:
     log_paths(args)  # a bad --log is named now, not after the run
     busy_poll_us(args)  # and a bad --busy-poll-us before any node starts
     friction_excess(args)  # and a bad --friction-excess
+    planner_rescue(args)  # and a rescue without fatrop
     interface_named = bool(args.interface or os.environ.get("CAN_INTERFACE") or
                            os.environ.get("CAN_CONFIG") or args.can_config)
     config = bus_config(args)
