@@ -355,9 +355,15 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 time.sleep(WAIT_POLL_S)
                 continue
             future = next(futures)
-            case, _ = under_way.pop(future.key.removeprefix(TASK_KEY_PREFIX), (None, None))
+            key = future.key.removeprefix(TASK_KEY_PREFIX)
+            case, _ = under_way.pop(key, (None, None))
             if case is None:  # stopped at its time limit: its row is written
                 future.release()
+                continue
+            if future.status not in ("finished", "error", "cancelled"):
+                # lost with its worker and run again elsewhere: it comes back when that ends
+                under_way[key] = (case, future)
+                futures.add(future)
                 continue
             if future.status == "finished":
                 row = future.result()
