@@ -54,8 +54,8 @@ def add_busy_poll_option(parser: argparse.ArgumentParser, who: str) -> None:
     """``--busy-poll-us``; ``who`` polls for what (the sentence's subject and verb)."""
     parser.add_argument("--busy-poll-us", type=float, default=0.0, metavar="US",
                         help=f"lockstep: {who} for up to US microseconds before blocking (0, "
-                             "the default: block at once). Faster lockstep on a VM (the "
-                             "README's benchmarks); takes a core while polling: only "
+                             "the default: block at once). Faster lockstep on some VMs "
+                             "(docs/performance.md); takes a core while polling: only "
                              "when each node has a core of its own")
 
 
