@@ -16,18 +16,20 @@ MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 CONTRACT = {
     "planner": ("baseline", "backend", "plans", "solve_ms_median", "solve_ms_p99", "solve_ms_max",
                 "baseline_solve_ms_median", "speedup_vs_baseline", "missed",
-                "iterations_median"),
+                "iterations_median", "ms_per_iteration_median"),
     "follower": ("step_us_median", "step_us_p99"),
     "plant": ("tick_us_median", "tick_us_p99"),
     "loop": ("realtime_factor_lockstep", "realtime_factor_lockstep_worst",
              "realtime_factor_lockstep_busy_poll", "realtime_factor_lockstep_busy_poll_worst",
+             "realtime_factor_lockstep_no_solves", "realtime_factor_lockstep_no_solves_worst",
              "latency_us_p50",
              "latency_us_p99", "latency_us_p99_worst", "late_commands", "late_fraction",
              "late_fraction_worst", "ticks", "realtime_factor_in_process",
              "realtime_factor_in_process_worst"),
     "in_process": ("backend", "realtime_factor", "realtime_factor_worst", "baseline_backend",
                    "baseline_realtime_factor", "ratio_vs_baseline", "tick_us_without_solves",
-                   "solve_share", "solve_share_worst"),
+                   "solve_share", "solve_share_worst", "realtime_factor_by_scenario",
+                   "realtime_factor_worst_by_scenario", "solves_allow_by_scenario"),
     "sweep": ("runs", "workers", "runs_per_s_sequential", "runs_per_s_sequential_worst",
               "runs_per_s_cluster", "runs_per_s_cluster_after_start",
               "speedup_vs_sequential", "speedup_vs_sequential_worst",
@@ -68,6 +70,19 @@ def test_bench_quick_writes_the_contract(tmp_path):
     assert in_process["ratio_vs_baseline"] == \
         in_process["realtime_factor"] / in_process["baseline_realtime_factor"]
     assert data["loop"]["realtime_factor_in_process"] == in_process["realtime_factor"]
+    # per scenario: the solves alone allow more than the loop makes (its ticks cost time too),
+    # and the worst run of the four is the worst scenario's
+    by_scenario = in_process["realtime_factor_by_scenario"]
+    assert list(by_scenario) == in_process["scenarios"]
+    for name, factor in by_scenario.items():
+        assert 0 < in_process["realtime_factor_worst_by_scenario"][name] <= factor
+        assert in_process["solves_allow_by_scenario"][name] > factor
+    assert min(in_process["realtime_factor_worst_by_scenario"].values()) == \
+        in_process["realtime_factor_worst"]
+    assert "the solves alone allow" in proc.stdout
+    assert planner["ms_per_iteration_median"] > 0
+    assert data["loop"]["realtime_factor_lockstep_no_solves"] > 0
+    assert "--controller aeb (no solves)" in proc.stdout
     assert "in-process loop, paper scenarios" in proc.stdout
     assert "share of the wall time in solves" in proc.stdout
 

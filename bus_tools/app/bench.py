@@ -3,13 +3,18 @@
 - planner: every plan of the four paper scenarios (closed loop, in process), replayed through the
   chosen back end and through the baseline (casadi Opti + IPOPT, ``ecu.planner_opti``) in this
   process, on the same problems, each warm-started from its own previous plan; the speed-up is
-  the ratio of the medians; objectives are compared plan by plan;
+  the ratio of the medians; objectives are compared plan by plan; the time per iteration
+  beside the iterations (which of the two a plan's time is short of);
 - follower: one step, over the samples of a closed-loop run;
 - plant: one 1 ms tick, over a closed-loop run;
-- loop: the lockstep real-time factor of a whole scenario between two processes (blocking, and
-  with both nodes busy polling, ``--busy-poll-us``), and the moving
-  scenario in real time (latency tick -> command, tick jitter, late commands), both over
-  udp_multicast in a private network namespace here (vcan0 where it is up).
+- loop: the lockstep real-time factor of a whole scenario between two processes (blocking,
+  with both nodes busy polling, ``--busy-poll-us``, and with ``--controller aeb``, which
+  solves nothing: the exchange's own ceiling), and the moving scenario in real time (latency
+  tick -> command, tick jitter, late commands), both over udp_multicast in a private network
+  namespace here (vcan0 where it is up);
+- in process: the four scenarios' real-time factor, each scenario's, and what their solves
+  alone allow (simulated time over the solves' time: the factor with ticks that cost
+  nothing), against plain IPOPT in this process (docs/performance.md).
 
 Each figure is a distribution over repetitions with the first (warm-up) repetition excluded.
 """
@@ -17,6 +22,7 @@ Each figure is a distribution over repetitions with the first (warm-up) repetiti
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import statistics
@@ -154,6 +160,10 @@ def bench_planner(backend: str, repetitions: int) -> dict:
         "baseline_missed": int(sum(1 for r, b in zip(base_runs[0], budgets_ms)
                                    if r["solve_ms"] > b)),
         "iterations_median": float(np.median([r["iterations"] for r in runs[0]])),
+        # the planner's time is iterations times their cost: which of the two misses the target
+        "ms_per_iteration_median": float(np.median([r["solve_ms"] / r["iterations"]
+                                                    for run in runs for r in run
+                                                    if r["iterations"] > 0])),
         "baseline_iterations_median": float(np.median([r["iterations"] for r in base_runs[0]])),
         "objective_rel_diff_median": float(np.median(rel)) if rel else float("nan"),
         "objective_rel_diff_max": float(max(rel)) if rel else float("nan"),
@@ -248,16 +258,21 @@ def bench_loop(backend: str, repetitions: int) -> dict:
     lockstep = [_two_process_run("straight", "lockstep", backend) for _ in range(repetitions)]
     polling = [_two_process_run("straight", "lockstep", backend, "--busy-poll-us",
                                 repr(LOCKSTEP_BUSY_POLL_US)) for _ in range(repetitions)]
+    # the exchange's own ceiling: lockstep with nothing solved (aeb only brakes)
+    exchange = [_two_process_run("straight", "lockstep", backend, "--controller", "aeb")
+                for _ in range(repetitions)]
     realtime = [_two_process_run("moving", "realtime", backend) for _ in range(repetitions)]
     # the other three scenarios once each in real time: does any plan miss its 2 m?
     others = {name: _two_process_run(name, "realtime", backend)
               for name in ("straight", "left", "right")}
-    errors = [r["error"] for r in lockstep + polling + realtime + list(others.values())
-              if "error" in r]
+    errors = [r["error"] for r in lockstep + polling + exchange + realtime
+              + list(others.values()) if "error" in r]
     if errors:
         return {"realtime_factor_lockstep": 0.0, "realtime_factor_lockstep_worst": 0.0,
                 "realtime_factor_lockstep_busy_poll": 0.0,
                 "realtime_factor_lockstep_busy_poll_worst": 0.0,
+                "realtime_factor_lockstep_no_solves": 0.0,
+                "realtime_factor_lockstep_no_solves_worst": 0.0,
                 "latency_us_p50": 0.0, "latency_us_p99": 0.0, "latency_us_p99_worst": 0.0,
                 "late_commands": -1, "late_fraction": 1.0, "late_fraction_worst": 1.0,
                 "ticks": 0, "error": errors[0]}
@@ -271,6 +286,10 @@ def bench_loop(backend: str, repetitions: int) -> dict:
                                                                       for r in polling)),
         "realtime_factor_lockstep_busy_poll_worst": float(min(r["realtime_factor"]
                                                               for r in polling)),
+        "realtime_factor_lockstep_no_solves": float(statistics.median(r["realtime_factor"]
+                                                                      for r in exchange)),
+        "realtime_factor_lockstep_no_solves_worst": float(min(r["realtime_factor"]
+                                                              for r in exchange)),
         "latency_us_p50": float(statistics.median(b["latency_us_p50"] for b in rt_bus)),
         "latency_us_p99": float(statistics.median(b["latency_us_p99"] for b in rt_bus)),
         "latency_us_p99_worst": float(max(b["latency_us_p99"] for b in rt_bus)),
@@ -315,18 +334,30 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
         prepare(settings.follower)
         planner = MotionPlanner(settings.planner, settings.solver)
         factors, tick_us, solve_share = [], [], []
+        by_scenario: dict[str, list[float]] = {name: [] for name in BUILTIN_SCENARIOS}
+        solves_allow: dict[str, list[float]] = {name: [] for name in BUILTIN_SCENARIOS}
         for rep in range(repetitions + 1):
-            for scenario in BUILTIN_SCENARIOS.values():
+            for scenario_name, scenario in BUILTIN_SCENARIOS.items():
                 result = run_closed_loop(scenario, settings, keep_trace=False, model=model,
                                          controller=Controller(settings, planner=planner))
                 if rep:
                     summary = result.summary
                     factors.append(summary["sim_time_s"] / summary["wall_time_s"])
+                    by_scenario[scenario_name].append(factors[-1])
                     solve_s = sum(r.solve_ms for r in result.controller.records
                                   if r.solve_ms == r.solve_ms) * 1e-3
+                    # the factor with ticks that cost nothing: what the solves alone allow
+                    solves_allow[scenario_name].append(summary["sim_time_s"] / solve_s
+                                                       if solve_s > 0 else math.inf)
                     tick_us.append((summary["wall_time_s"] - solve_s) / result.world.tick * 1e6)
                     solve_share.append(solve_s / summary["wall_time_s"])
         out.update({f"{label}backend": name,
+                    f"{label}realtime_factor_by_scenario":
+                        {k: float(statistics.median(v)) for k, v in by_scenario.items()},
+                    f"{label}realtime_factor_worst_by_scenario":
+                        {k: float(min(v)) for k, v in by_scenario.items()},
+                    f"{label}solves_allow_by_scenario":
+                        {k: float(statistics.median(v)) for k, v in solves_allow.items()},
                     f"{label}realtime_factor": float(statistics.median(factors)),
                     f"{label}realtime_factor_worst": float(min(factors)),
                     f"{label}tick_us_without_solves": float(statistics.median(tick_us)),
@@ -430,6 +461,7 @@ def format_bench(r: dict) -> str:
         f"{pl.get('plans_compared', 0):10d}",
         f"{'iterations (ours / baseline, median)':38s} {pl['iterations_median']:10.0f} "
         f"{pl['baseline_iterations_median']:10.0f}",
+        f"{'  ours: time per iteration [ms]':38s} {pl.get('ms_per_iteration_median', 0.0):10.3f}",
         f"{'follower step [us]':38s} {fo['step_us_median']:10.1f} {fo['step_us_p99']:10.1f}"
         f"{'':11s} {'p99<=50':>14s}",
         f"{'plant tick [us]':38s} {pt['tick_us_median']:10.1f} {pt['tick_us_p99']:10.1f}"
@@ -444,6 +476,9 @@ def format_bench(r: dict) -> str:
             f"{'  the same, --busy-poll-us 2000':38s} "
             f"{lo.get('realtime_factor_lockstep_busy_poll', 0.0):10.2f}x {'worst':>9s} "
             f"{lo.get('realtime_factor_lockstep_busy_poll_worst', 0.0):9.2f}x {'>=5x':>14s}",
+            f"{'  the same, --controller aeb (no solves)':38s} "
+            f"{lo.get('realtime_factor_lockstep_no_solves', 0.0):10.2f}x {'worst':>9s} "
+            f"{lo.get('realtime_factor_lockstep_no_solves_worst', 0.0):9.2f}x",
             f"{'real time latency tick->cmd [us]':38s} {lo['latency_us_p50']:10.0f} "
             f"{lo['latency_us_p99']:10.0f}{'':11s} {'p99<=500':>14s}",
             f"{'  p99, worst repetition [us]':38s} {lo.get('latency_us_p99_worst', 0.0):10.0f}",
@@ -471,6 +506,13 @@ def format_bench(r: dict) -> str:
             f"{'  share of the wall time in solves':38s} {100 * ip['solve_share']:9.0f}% "
             f"{'worst':>10s} {100 * ip['solve_share_worst']:9.0f}%",
         ]
+        for key, title in (("realtime_factor_by_scenario", "  by scenario [x rt]"),
+                           ("realtime_factor_worst_by_scenario", "  by scenario, worst [x rt]"),
+                           ("solves_allow_by_scenario", "  the solves alone allow [x rt]")):
+            values = ip.get(key)
+            if values:
+                lines.append(f"{title:38s} " + ", ".join(f"{name} {value:.2f}"
+                                                         for name, value in values.items()))
     sw = r.get("sweep")
     if sw:
         lines += [
