@@ -82,7 +82,7 @@ def test_bench_quick_writes_the_contract(tmp_path):
     assert "the solves alone allow" in proc.stdout
     assert planner["ms_per_iteration_median"] > 0
     assert data["loop"]["realtime_factor_lockstep_no_solves"] > 0
-    assert "--controller aeb (no solves)" in proc.stdout
+    assert "the same, aeb (nothing solved)" in proc.stdout
     assert "in-process loop, paper scenarios" in proc.stdout
     assert "share of the wall time in solves" in proc.stdout
 

@@ -476,7 +476,7 @@ def format_bench(r: dict) -> str:
             f"{'  the same, --busy-poll-us 2000':38s} "
             f"{lo.get('realtime_factor_lockstep_busy_poll', 0.0):10.2f}x {'worst':>9s} "
             f"{lo.get('realtime_factor_lockstep_busy_poll_worst', 0.0):9.2f}x {'>=5x':>14s}",
-            f"{'  the same, --controller aeb (no solves)':38s} "
+            f"{'  the same, aeb (nothing solved)':38s} "
             f"{lo.get('realtime_factor_lockstep_no_solves', 0.0):10.2f}x {'worst':>9s} "
             f"{lo.get('realtime_factor_lockstep_no_solves_worst', 0.0):9.2f}x",
             f"{'real time latency tick->cmd [us]':38s} {lo['latency_us_p50']:10.0f} "
