@@ -333,7 +333,7 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
         settings = replace(ControllerSettings(), solver=SolverSettings(backend=name))
         prepare(settings.follower)
         planner = MotionPlanner(settings.planner, settings.solver)
-        factors, tick_us, solve_share = [], [], []
+        tick_us, solve_share = [], []
         by_scenario: dict[str, list[float]] = {name: [] for name in BUILTIN_SCENARIOS}
         solves_allow: dict[str, list[float]] = {name: [] for name in BUILTIN_SCENARIOS}
         for rep in range(repetitions + 1):
@@ -342,8 +342,8 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
                                          controller=Controller(settings, planner=planner))
                 if rep:
                     summary = result.summary
-                    factors.append(summary["sim_time_s"] / summary["wall_time_s"])
-                    by_scenario[scenario_name].append(factors[-1])
+                    by_scenario[scenario_name].append(summary["sim_time_s"]
+                                                      / summary["wall_time_s"])
                     solve_s = sum(r.solve_ms for r in result.controller.records
                                   if r.solve_ms == r.solve_ms) * 1e-3
                     # the factor with ticks that cost nothing: what the solves alone allow
@@ -351,6 +351,7 @@ def bench_in_process(backend: str, repetitions: int) -> dict:
                                                        if solve_s > 0 else math.inf)
                     tick_us.append((summary["wall_time_s"] - solve_s) / result.world.tick * 1e6)
                     solve_share.append(solve_s / summary["wall_time_s"])
+        factors = [factor for runs in by_scenario.values() for factor in runs]
         out.update({f"{label}backend": name,
                     f"{label}realtime_factor_by_scenario":
                         {k: float(statistics.median(v)) for k, v in by_scenario.items()},

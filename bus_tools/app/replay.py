@@ -17,10 +17,10 @@ Which tick a recorded command acts on:
   the first state, ``PlantSettings.first_answer_wait_ms``). Where that leaves it open (a
   command logged near a cut-off; a plant behind its clock, which reads nothing more once past
   its cut-off), every reading up to ``AMBIGUITY_S`` past the cut-off is tried and the one that
-  reproduces the next recorded state is taken (``ambiguous_ticks_resolved``). Successive commands differ by
-  hundredths of a N m, so a wrong reading can still reproduce the next state's bits and show
-  only later: a real-time recording replays closely, not always to the bit, and the report
-  says where it first differs.
+  reproduces the next recorded state is taken (``ambiguous_ticks_resolved``). Successive
+  commands differ by hundredths of a N m, so a wrong reading can still reproduce the next
+  state's bits and show only later: a real-time recording replays closely, not always to the
+  bit, and the report says where it first differs.
 
 A log without PLANT_STATE frames (a recording of a real ECU's commands alone) is replayed by
 ``tick_answered`` as in lockstep; there is nothing to compare, the report gives the judged run.

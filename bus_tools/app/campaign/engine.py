@@ -356,15 +356,15 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 continue
             future = next(futures)
             key = future.key.removeprefix(TASK_KEY_PREFIX)
-            case, _ = under_way.pop(key, (None, None))
-            if case is None:  # stopped at its time limit: its row is written
+            if key not in under_way:  # stopped at its time limit: its row is written
                 future.release()
                 continue
             if future.status not in ("finished", "error", "cancelled"):
-                # lost with its worker and run again elsewhere: it comes back when that ends
-                under_way[key] = (case, future)
+                # lost with its worker and run again elsewhere: it stays under way (its time
+                # limit watched) and comes back when that ends
                 futures.add(future)
                 continue
+            case, _ = under_way.pop(key)
             if future.status == "finished":
                 row = future.result()
             else:  # the worker died on it more often than allowed, or it was cancelled
