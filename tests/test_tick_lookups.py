@@ -201,3 +201,91 @@ def test_the_start_state_prediction_on_floats_is_the_numpy_forms_bits():
                 got = predict_start_state(params, plan, road.kappa_at, start, state, target)
                 assert got.tobytes() == numpy_form(plan, road.kappa_at, start, state,
                                                    target).tobytes()
+
+
+def _judge_as_written_before(judge, time_s, s_m, e_m, vx_mps, vy_mps):
+    """Judge.observe as it was before its comparisons were written out: the scenario's
+    emin_at / emax_at and min / max."""
+    scenario = judge.scenario
+    speed = math.hypot(vx_mps, vy_mps)
+    obstacle = scenario.obstacle
+    if obstacle is not None and judge.v_at_obstacle_kmh is None and s_m >= obstacle.from_s_m:
+        if judge._previous is not None and s_m > judge._previous[0]:
+            s0, v0 = judge._previous
+            frac = (obstacle.from_s_m - s0) / (s_m - s0)
+            judge.v_at_obstacle_kmh = 3.6 * (v0 + frac * (speed - v0))
+        else:
+            judge.v_at_obstacle_kmh = 3.6 * speed
+    emin = scenario.emin_at(s_m, time_s)
+    emax = scenario.emax_at(s_m)
+    in_span = obstacle is not None and obstacle.from_s_m <= s_m <= obstacle.to_s_m
+    if in_span:
+        judge.min_obstacle_clearance_m = min(judge.min_obstacle_clearance_m, e_m - emin)
+        if e_m < emin:
+            judge.collision = True
+    elif e_m < -scenario.road_half_width_m:
+        judge.off_road = True
+    if e_m > emax:
+        judge.off_road = True
+    judge.min_road_clearance_m = min(judge.min_road_clearance_m, e_m - emin, emax - e_m)
+    judge.max_abs_e_m = max(judge.max_abs_e_m, abs(e_m))
+    past_edge = abs(e_m) - scenario.road_half_width_m
+    if past_edge > 0.0:
+        judge.max_past_edge_m = max(judge.max_past_edge_m, past_edge)
+        if judge._previous_time_s is not None:
+            dt = time_s - judge._previous_time_s
+            judge.off_road_time_s += dt
+            judge.off_road_distance_m += dt * 0.5 * (speed + judge._previous[1])
+    judge._previous_time_s = time_s
+    if speed > judge.body_slip_min_speed_mps:
+        judge.max_body_slip_deg = max(judge.max_body_slip_deg,
+                                      abs(math.degrees(math.atan2(vy_mps, vx_mps))))
+    judge.final_speed_kmh = 3.6 * speed
+    judge._previous = (s_m, speed)
+    judge.samples += 1
+
+
+_JUDGE_FIELDS = ("v_at_obstacle_kmh", "min_obstacle_clearance_m", "min_road_clearance_m",
+                 "max_abs_e_m", "max_body_slip_deg", "final_speed_kmh", "collision", "off_road",
+                 "samples", "off_road_distance_m", "off_road_time_s", "max_past_edge_m",
+                 "_previous", "_previous_time_s")
+
+
+def _judge_state(judge):
+    return [repr(getattr(judge, name)) for name in _JUDGE_FIELDS]  # repr: -0.0 and nan too
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), which=st.sampled_from(
+    ["straight", "moving", "empty", "wide", "edge_beyond_road"]))
+def test_the_judge_is_its_min_max_form_to_the_bit(seed, which):
+    """Judge.observe writes Scenario.emin_at / emax_at, min and max out as comparisons: the
+    same state after every tick as the form it replaces, on runs that cross the obstacle's
+    span (standing, walking, and an edge outside the road), leave the road on both sides,
+    repeat s, go backwards, and hit the bounds' values exactly."""
+    from dataclasses import replace
+
+    from plant.judge import Judge
+    from plant.scenario import Obstacle
+    base = BUILTIN_SCENARIOS["straight"]
+    scenario = {"straight": base, "moving": BUILTIN_SCENARIOS["moving"],
+                "empty": replace(base, obstacle=None),
+                "wide": replace(base, road_half_width_m=3.5),
+                "edge_beyond_road": replace(base, obstacle=Obstacle(20.0, 22.0, -3.0, 1.0))}[which]
+    rng = np.random.default_rng(seed)
+    fast, slow = Judge(scenario), Judge(scenario)
+    w = scenario.road_half_width_m
+    s, time_s = float(rng.uniform(0.0, 19.0)), 0.0
+    specials = [0.0, -0.0, w, -w, 1.3, 1.3 - 1e-16, 20.0, 22.0]
+    for _ in range(int(rng.integers(1, 400))):
+        time_s += float(rng.choice([1e-3, 0.0, 0.5]))
+        s += float(rng.choice([0.0, 0.02, 0.3, -0.1, 1.0]))
+        if rng.random() < 0.05:
+            s = float(rng.choice([20.0, 22.0, math.nextafter(20.0, 0.0)]))
+        e = float(rng.choice(specials)) if rng.random() < 0.2 else float(rng.normal(0.0, 2.0))
+        vx = float(rng.choice([0.0, 5.0])) if rng.random() < 0.1 else float(rng.uniform(-1, 30))
+        vy = float(rng.normal(0.0, 2.0))
+        fast.observe(time_s, s, e, vx, vy)
+        _judge_as_written_before(slow, time_s, s, e, vx, vy)
+        assert _judge_state(fast) == _judge_state(slow)
+    assert fast.outcome() == slow.outcome()
