@@ -85,10 +85,10 @@ class Judge:
                     in_span = True
                     edge = edge_m - edge_speed * time_s
                     emin = right_edge if right_edge > edge else edge
+        above_emin = e_m - emin
         if in_span:
-            clearance = e_m - emin
-            if clearance < self.min_obstacle_clearance_m:
-                self.min_obstacle_clearance_m = clearance
+            if above_emin < self.min_obstacle_clearance_m:
+                self.min_obstacle_clearance_m = above_emin
             if e_m < emin:
                 self.collision = True
         elif e_m < right_edge:
@@ -96,12 +96,11 @@ class Judge:
         if e_m > half_width:  # emax (39b)
             self.off_road = True
         road_clearance = self.min_road_clearance_m
-        clearance = e_m - emin
-        if clearance < road_clearance:
-            road_clearance = clearance
-        clearance = half_width - e_m
-        if clearance < road_clearance:
-            road_clearance = clearance
+        if above_emin < road_clearance:
+            road_clearance = above_emin
+        below_emax = half_width - e_m
+        if below_emax < road_clearance:
+            road_clearance = below_emax
         self.min_road_clearance_m = road_clearance
         abs_e = abs(e_m)
         if abs_e > self.max_abs_e_m:
