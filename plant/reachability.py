@@ -347,7 +347,9 @@ def replay_inputs(scenario: Scenario, result: ReachResult,
                   model: PlantModel | None = None) -> dict:
     """Fly the search's inputs open loop through the plant's 1 ms ticks (each interval's input
     held from the tick at or after its start) and judge the run: the judge's outcome as a
-    dict (``plant.judge.Judge.result``)."""
+    dict (``plant.judge.Judge.result``), with ``margin_m``, the margin m of the flown run
+    itself: the least distance from the moose over its span and from both road edges
+    (``Judge.min_road_clearance_m``), what the search maximises (module docstring)."""
     world = World(scenario, model)
     edges = result.time_s[1:]
     last = len(result.inputs) - 1
@@ -358,4 +360,4 @@ def replay_inputs(scenario: Scenario, result: ReachResult,
         # open loop's drift): the wheel held, the last brake torques kept, until stopped
         world.apply(float(command[0]) if index <= last else 0.0, command[1:])
         world.advance()
-    return world.judge.result()
+    return {**world.judge.result(), "margin_m": float(world.judge.min_road_clearance_m)}

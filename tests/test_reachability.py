@@ -65,6 +65,12 @@ def test_the_paper_straight_road_passes_by_what_the_gap_allows():
     judged = replay_inputs(scenario, result)
     assert not judged["collision"] and not judged["off_road"]
     assert judged["min_obstacle_clearance_m"] == pytest.approx(result.margin_m, abs=0.03)
+    # the flown run's own margin: the least of the moose's clearance and both edges'. With
+    # 32 intervals the open loop drifts from the collocated path by a few cm (0.49 against
+    # 0.53 m when written)
+    assert judged["margin_m"] == pytest.approx(result.margin_m, abs=0.06)
+    assert judged["margin_m"] <= judged["min_obstacle_clearance_m"]
+    assert judged["margin_m"] <= scenario.road_half_width_m - judged["max_abs_e_m"] + 1e-12
 
 
 @pytest.mark.slow
@@ -224,6 +230,44 @@ def test_reach_over_a_sweep_can_search_one_goals_cases_only(tmp_path):
     assert "error: --goal braking_suffices: expected --sweep DIR with it" in done.stderr
 
 
+class _FakeSearch:
+    """What ``best_margin`` returns, as far as ``reach_from`` reads it."""
+
+    def __init__(self, margin_m: float, converged: bool):
+        self.margin_m, self.converged = margin_m, converged
+        self.status = "Solve_Succeeded" if converged else "Maximum_Iterations_Exceeded"
+        self.iterations = 40 if converged else 1000
+        self.speed_at_obstacle_kmh = 81.0
+
+
+@pytest.mark.parametrize("search_margin, converged, flown, could", [
+    # an iterate at IPOPT's limit, its margin variable far off, whose inputs flown through
+    # the plant pass with 8 cm: the car could (traced on a goals cell, 100 km/h, 0.7 m gap)
+    (-3.145, False, {"collision": False, "off_road": False, "margin_m": 0.08}, True),
+    # a converged search whose replay keeps less than the claimed 1 cm: not claimed
+    (0.02, True, {"collision": False, "off_road": False, "margin_m": 0.004}, False),
+    # a converged search with room whose replay hits the moose: not claimed
+    (0.20, True, {"collision": True, "off_road": False, "margin_m": -0.03}, False),
+    # the replay off the road: not claimed
+    (0.20, True, {"collision": False, "off_road": True, "margin_m": -0.01}, False),
+    (0.15, True, {"collision": False, "off_road": False, "margin_m": 0.15}, True),
+])
+def test_the_car_could_when_the_flown_inputs_are_safe(monkeypatch, search_margin, converged,
+                                                       flown, could):
+    import plant.reachability as search_module
+    from bus_tools.app.reach import reach_from
+    judged = {"min_obstacle_clearance_m": flown["margin_m"], "max_past_edge_m": 0.0, **flown}
+    monkeypatch.setattr(search_module, "straight_braking_guess", lambda scenario, model: None)
+    monkeypatch.setattr(search_module, "best_margin",
+                        lambda scenario, start, settings, model: _FakeSearch(search_margin,
+                                                                             converged))
+    monkeypatch.setattr(search_module, "replay_inputs", lambda scenario, result, model: judged)
+    report = reach_from(Scenario(name="cell"), "braking")
+    assert report.car_could is could
+    assert report.margin_m == search_margin and report.replay_margin_m == flown["margin_m"]
+    assert report.replay_safe is not (flown["collision"] or flown["off_road"])
+
+
 def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):
     from dataclasses import replace as copy_with
 
@@ -268,11 +312,18 @@ def test_the_answer_says_which_of_the_three_it_is():
         scenario="cell", guess="robust", guess_safe=False, guess_clearance_m=-0.11,
         margin_m=0.35, car_could=True, converged=True, status="Solve_Succeeded",
         iterations=133, search_s=38.0, v_at_obstacle_kmh=30.9, replay_safe=True,
-        replay_clearance_m=0.355, replay_past_edge_m=0.0, starts="robust +0.350")
+        replay_clearance_m=0.355, replay_past_edge_m=0.0, replay_margin_m=0.34,
+        starts="robust +0.350")
     lines = _describe(report)
-    assert lines[0] == "reach cell: the car can keep 0.35 m from the moose and the road's edges"
+    # the margin said is the flown run's, not the search's own (0.35)
+    assert lines[0] == "reach cell: the car can keep 0.34 m from the moose and the road's edges"
     assert "robust's run (unsafe, clearance -0.11 m)" in lines[1]
-    assert "its inputs flown through the plant: safe, clearance 0.35 m" in lines[2]
+    assert ("its inputs flown through the plant: safe, margin 0.34 m, clearance 0.35 m"
+            in lines[2])
+    unconverged = copy_with(report, margin_m=-3.145, converged=False, replay_margin_m=0.08,
+                            status="Maximum_Iterations_Exceeded")
+    assert _describe(unconverged)[0] == ("reach cell: the car can keep 0.08 m from the moose "
+                                         "and the road's edges")
     unconfirmed = copy_with(report, car_could=False, replay_safe=False, margin_m=0.02)
     assert "which its replay does not confirm" in _describe(unconfirmed)[0]
     none = copy_with(report, car_could=False, replay_safe=False, margin_m=-0.184,

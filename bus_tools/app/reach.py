@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -34,8 +35,9 @@ GUESS_CHOICES = ("robust", "paper", "aeb", "braking")
 DEFAULT_STARTS = ("robust", "paper", "braking")
 """The starts tried in turn: where one finds nothing, another often does."""
 _COMMAND_FIELDS = ("steer_rate", "T_1", "T_2", "T_3", "T_4")
-# a margin the replay must confirm: the open-loop replay drifts from the collocated
-# trajectory by millimetres, so a margin under this is reported but not claimed
+# the margin the flown inputs must keep for the car to be called able: the replay is the
+# evidence (the search's own margin is the collocated trajectory's, which the open-loop replay
+# leaves by millimetres, and an iterate at IPOPT's limit may be infeasible)
 CLAIMED_MARGIN_M = 0.01
 
 
@@ -56,7 +58,9 @@ class ReachReport:
     margin_m: float
     """The best margin found: >= 0 clears moose and edges by it, < 0 fails by it."""
     car_could: bool
-    """The margin is at least ``CLAIMED_MARGIN_M`` and the replayed inputs are safe."""
+    """The search's inputs, flown through the plant (``replay_inputs``), are safe with at
+    least ``CLAIMED_MARGIN_M`` (``replay_margin_m``): a trajectory that exists, found by the
+    search whether or not IPOPT converged."""
     converged: bool
     status: str
     iterations: int
@@ -66,6 +70,9 @@ class ReachReport:
     replay_safe: bool
     replay_clearance_m: float
     replay_past_edge_m: float
+    replay_margin_m: float = math.nan
+    """The flown run's own margin m: its least distance from the moose over the span and from
+    both road edges (``plant.reachability.replay_inputs``). ``car_could`` is this >= 1 cm."""
     starts: str = ""
     """Each start tried and its best margin, in order (``robust -0.229; paper -0.143``)."""
 
@@ -113,15 +120,18 @@ def reach_from(scenario, guess: str = "robust", controller_settings_=None, setti
     search_s = time.perf_counter() - started
     judged = replay_inputs(scenario, result, model)
     replay_safe = not (judged["collision"] or judged["off_road"])
+    replay_margin = float(judged["margin_m"])
     return ReachReport(
         scenario=scenario.name, guess=guess, guess_safe=guess_safe,
         guess_clearance_m=guess_clearance, margin_m=result.margin_m,
-        car_could=bool(result.margin_m >= CLAIMED_MARGIN_M and replay_safe),
+        # the inputs flown through the plant decide, whatever the search's own verdict
+        car_could=bool(replay_safe and replay_margin >= CLAIMED_MARGIN_M),
         converged=result.converged, status=result.status, iterations=result.iterations,
         search_s=search_s, v_at_obstacle_kmh=result.speed_at_obstacle_kmh,
         replay_safe=replay_safe,
         replay_clearance_m=float(judged["min_obstacle_clearance_m"]),
         replay_past_edge_m=float(judged["max_past_edge_m"]),
+        replay_margin_m=replay_margin,
         starts=f"{guess} {result.margin_m:+.3f}")
 
 
@@ -271,7 +281,7 @@ def reach_counts(rows: list[dict], total: int) -> dict:
     could = [r for r in done if r["car_could"]]
     return {"runs": total, "searched": len(done), "errors": len(rows) - len(done),
             "car_could": len(could), "none_found": len(done) - len(could),
-            "margin_m_median": (float(np.median([r["margin_m"] for r in could]))
+            "margin_m_median": (float(np.median([r["replay_margin_m"] for r in could]))
                                 if could else None)}
 
 

@@ -25,9 +25,9 @@ def _describe(report) -> list[str]:
         verdict = "safe" if report.guess_safe else "unsafe"
         start = (f"searched from {report.guess}'s run ({verdict}, clearance "
                  f"{report.guess_clearance_m:.2f} m)")
-    if report.car_could:
-        head = (f"the car can keep {report.margin_m:.2f} m from the moose and the road's "
-                "edges")
+    if report.car_could:  # the flown run is the evidence, whatever the search's margin
+        head = (f"the car can keep {report.replay_margin_m:.2f} m from the moose and the "
+                "road's edges")
     elif report.margin_m >= 0:
         head = (f"the best trajectory found keeps {report.margin_m:.3f} m, which its replay "
                 "does not confirm")
@@ -36,10 +36,12 @@ def _describe(report) -> list[str]:
     replay = ("safe" if report.replay_safe else "unsafe")
     return [f"reach {report.scenario}: {head}",
             f"  {start}; IPOPT {report.status}, {report.iterations} iterations; "
-            f"starts tried (best margin): {report.starts}; {report.search_s:.0f} s in all",
+            f"starts tried (the search's margin): {report.starts}; "
+            f"{report.search_s:.0f} s in all",
             f"  at the obstacle {report.v_at_obstacle_kmh:.1f} km/h; its inputs flown through "
-            f"the plant: {replay}, clearance {report.replay_clearance_m:.2f} m, "
-            f"{report.replay_past_edge_m:.2f} m past an edge"]
+            f"the plant: {replay}, margin {report.replay_margin_m:.2f} m, clearance "
+            f"{report.replay_clearance_m:.2f} m, {report.replay_past_edge_m:.2f} m past an "
+            "edge"]
 
 
 def cmd_reach(args) -> int:
@@ -66,7 +68,8 @@ def cmd_reach(args) -> int:
                 if args.quiet:
                     return
                 what = (row["error"] or
-                        (f"car could, margin {row['margin_m']:.2f} m" if row["car_could"]
+                        (f"car could, margin {row['replay_margin_m']:.2f} m flown"
+                         if row["car_could"]
                          else f"none found, best margin {row['margin_m']:.2f} m"))
                 print(f"  [{done}/{total}] run {row['run_index']}: {what}", file=sys.stderr,
                       flush=True)
