@@ -56,7 +56,8 @@ class ReachReport:
     """The judge's verdict on that run (None for straight braking: not run)."""
     guess_clearance_m: float | None
     margin_m: float
-    """The best margin found: >= 0 clears moose and edges by it, < 0 fails by it."""
+    """The search's own margin, the collocated trajectory's: >= 0 clears moose and edges by
+    it, < 0 fails by it (an iterate at IPOPT's limit may say less than its inputs fly)."""
     car_could: bool
     """The search's inputs, flown through the plant (``replay_inputs``), are safe with at
     least ``CLAIMED_MARGIN_M`` (``replay_margin_m``): a trajectory that exists, found by the
