@@ -276,7 +276,7 @@ def test_reach_tries_the_starts_in_turn_and_keeps_the_best(monkeypatch):
         scenario="s", guess="", guess_safe=False, guess_clearance_m=-0.1, margin_m=0.0,
         car_could=False, converged=True, status="Solve_Succeeded", iterations=10,
         search_s=1.0, v_at_obstacle_kmh=50.0, replay_safe=False, replay_clearance_m=0.0,
-        replay_past_edge_m=0.0)
+        replay_past_edge_m=0.0, replay_margin_m=0.0)
     margins = {"robust": (-0.3, False), "paper": (-0.1, False), "braking": (0.2, True),
                "aeb": (0.5, True)}
     calls = []

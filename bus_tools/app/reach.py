@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -71,7 +70,7 @@ class ReachReport:
     replay_safe: bool
     replay_clearance_m: float
     replay_past_edge_m: float
-    replay_margin_m: float = math.nan
+    replay_margin_m: float
     """The flown run's own margin m: its least distance from the moose over the span and from
     both road edges (``plant.reachability.replay_inputs``). ``car_could`` is this >= 1 cm."""
     starts: str = ""
