@@ -34,6 +34,7 @@ from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, brakin
 from .safety import (FallbackParams, PlanMonitorParams, fallback_reference, plan_departure,
                      reference_blocked, velocity_angle, violation_beyond_start)
 from .schedule import Outcome, PlanSlot, ReplanSchedule
+from .wheel_slip import WheelSlipParams, limit_wheel_slip
 
 log = logging.getLogger(__name__)
 
@@ -127,6 +128,13 @@ class ControllerSettings:
     the path)."""
     monitor: PlanMonitorParams = PlanMonitorParams()
     """With ``safety_net``: when the car has left its plan."""
+    wheel_slip: WheelSlipParams | None = None
+    """Beyond the paper (``--wheel-slip-limit``, every controller): release a wheel's brake
+    torque as its measured slip ratio passes the tyre's peak (``ecu/wheel_slip.py``), as
+    anti-lock braking does. The follower's torques (38) aim at the friction the ECU believes
+    in; on a road with less they lock the wheels, and a locked car slides off the road
+    (docs/controller.md, the wheel-slip limit). None: the torques as the follower gives them,
+    as in the paper."""
     best_effort_plans: str = "start_only"
     """Which best-effort plans (the start already outside (12c), ``Plan.best_effort``) become
     active: ``start_only``: those inside (12c) from node 2 on, where the start forces nothing
@@ -542,6 +550,14 @@ class Controller:
         hold = self.settings.handover_hold_steering and self.schedule.handed_over
         if aeb or self._braking_alone or hold:
             out.steer_rate_radps = 0.0  # brakes only: the steering wheel stays where it is
+        slip = self.settings.wheel_slip
+        if slip is not None and meas.omega is not None:
+            fo = self.settings.follower
+            out.brake_torque_nm = limit_wheel_slip(
+                slip, out.brake_torque_nm, meas.omega, meas.vx, meas.vy, meas.r, meas.delta,
+                fo.wheel_radius_m, fo.lx_m, fo.ly_m)
+            # the yaw-moment estimate (25b) of the next step takes the torques commanded
+            self.follower_state.brake_torque_nm = list(out.brake_torque_nm)
         self.last_output = out
         return out
 

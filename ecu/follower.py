@@ -125,6 +125,9 @@ class Measurement:
     vy_dot: float
     alpha: tuple[float, float, float, float]
     fz: tuple[float, float, float, float]
+    omega: tuple[float, float, float, float] | None = None
+    """The wheel speeds [rad/s] (the follower does not use them; the wheel-slip limit does,
+    ``ecu/wheel_slip.py``). None: not measured."""
 
 
 @dataclass(slots=True)

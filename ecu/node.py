@@ -240,7 +240,9 @@ class EcuNode:
         meas = Measurement(dpsi=sig["dpsi"], vx=sig["vx"], vy=sig["vy"], r=sig["r"],
                            delta=sig["delta"], vx_dot=sig["vx_dot"], vy_dot=sig["vy_dot"],
                            alpha=(sig["alpha_1"], sig["alpha_2"], sig["alpha_3"], sig["alpha_4"]),
-                           fz=(sig["Fz_1"], sig["Fz_2"], sig["Fz_3"], sig["Fz_4"]))
+                           fz=(sig["Fz_1"], sig["Fz_2"], sig["Fz_3"], sig["Fz_4"]),
+                           omega=(sig["omega_1"], sig["omega_2"], sig["omega_3"],
+                                  sig["omega_4"]))
         if self._road is None:
             # no road yet: brake straight (the controller needs the road to plan)
             controller.set_road(RoadKnowledge((0.0,), (0.0,), 2.5, -2.5))

@@ -687,6 +687,23 @@ def test_the_predictive_obstacle_reaches_the_planning_runs_only():
         parse_spec({"base": "moving", "run": {"predictive_obstacle": "yes"}})
 
 
+def test_the_wheel_slip_limit_reaches_every_run_and_is_validated():
+    from bus_tools.app.campaign.runner import _settings
+    axes = {"initial_speed_kmh": [80.0]}
+    run = {"controller": ["paper", "robust", "aeb"]}
+    plain = grid_cases(parse_spec({"base": "straight", "axes": axes, "run": run}))
+    limited = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                     "run": {**run, "wheel_slip_limit": True}}))
+    assert [c.wheel_slip_limit for c in limited] == [True, True, True]
+    assert all(c.run_key != p.run_key for c, p in zip(limited, plain))
+    assert all("--wheel-slip-limit" in c.run_options() for c in limited)
+    assert not any("--wheel-slip-limit" in c.run_options() for c in plain)
+    assert all(_settings(c).wheel_slip is not None for c in limited)
+    assert all(_settings(c).wheel_slip is None for c in plain)
+    with pytest.raises(SweepSpecError, match=r"run.wheel_slip_limit: expected true or false"):
+        parse_spec({"base": "straight", "run": {"wheel_slip_limit": 1}})
+
+
 def test_the_planner_rescue_reaches_the_solver_and_is_validated():
     from bus_tools.app.campaign.runner import _settings
     axes = {"initial_speed_kmh": [80.0]}

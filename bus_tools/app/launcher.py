@@ -108,6 +108,8 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
             ecu_cmd += ["--faults", args.faults]
         if args.predictive_obstacle:
             ecu_cmd.append("--predictive-obstacle")
+        if args.wheel_slip_limit:
+            ecu_cmd.append("--wheel-slip-limit")
         ecu_cmd += ["--controller", args.controller]
         if args.mu_hat is not None:
             ecu_cmd += ["--mu-hat", repr(args.mu_hat)]

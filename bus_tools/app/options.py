@@ -99,6 +99,10 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                              "IPOPT in lockstep, but slower in real time; docs/controller.md)")
     parser.add_argument("--predictive-obstacle", action="store_true",
                         help="plan with the obstacle edge where it will be (default: observed)")
+    parser.add_argument("--wheel-slip-limit", action="store_true",
+                        help="release a wheel's brake torque as its slip passes the tyre's peak, "
+                             "as anti-lock braking does (default: the follower's torques as "
+                             "they are, as in the paper; docs/controller.md)")
     parser.add_argument("--controller", default="paper", choices=controller_kinds(),
                         help="paper: the paper's planner and follower (default); aeb: "
                              "straight-line braking at the friction limit, never steering")

@@ -85,10 +85,12 @@ def _settings(case: Case):
     from ecu.controller import ControllerSettings
     from ecu.planner import SolverSettings
     from ecu.variants import controller_settings
+    from ecu.wheel_slip import WheelSlipParams
     base = replace(ControllerSettings(),
                    solver=SolverSettings(backend=case.planner_backend,
                                          rescue_backend=case.planner_rescue),
-                   predictive_obstacle=case.predictive_obstacle)
+                   predictive_obstacle=case.predictive_obstacle,
+                   wheel_slip=WheelSlipParams() if case.wheel_slip_limit else None)
     settings = controller_settings(case.controller, case.mu_hat, base)
     if case.friction_excess is not None:  # "off": every solved plan, as the paper
         settings = replace(settings, friction_excess=None if case.friction_excess == "off"

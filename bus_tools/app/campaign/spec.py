@@ -61,7 +61,7 @@ AXES: dict[str, str] = {
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
 RUN_KEYS = {"controller", "mode", "planner_backend", "planner_rescue", "faults",
-            "friction_excess", "predictive_obstacle", "time_limit_s"}
+            "friction_excess", "predictive_obstacle", "wheel_slip_limit", "time_limit_s"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
 PLANNER_RESCUES = ("fatrop", "ipopt")
@@ -122,6 +122,9 @@ class SweepSpec:
     predictive_obstacle: bool = False
     """The planning runs (``paper``, ``robust``) plan with the obstacle edge where it will be
     (``ControllerSettings.predictive_obstacle``; the same runs for a standing obstacle)."""
+    wheel_slip_limit: bool = False
+    """Every run's ECU releases a wheel's brake torque past the tyre's peak slip
+    (``ControllerSettings.wheel_slip``, ``--wheel-slip-limit``)."""
     time_limit_s: float = TIME_LIMIT_S
     """A run still going after this wall time, s, is stopped and kept as a row with its error
     (the engine restarts its worker; a bus run's processes are killed)."""
@@ -162,6 +165,8 @@ class Case:
     None: not given, the controller's default)."""
     predictive_obstacle: bool = False
     """Plan with the obstacle edge where it will be (``--predictive-obstacle``)."""
+    wheel_slip_limit: bool = False
+    """Release a wheel's brake torque past the tyre's peak slip (``--wheel-slip-limit``)."""
     time_limit_s: float = TIME_LIMIT_S
     """The spec's ``time_limit_s``: how a run is run, not what it is (not in ``run_key``)."""
     search_cell: int = -1
@@ -181,6 +186,8 @@ class Case:
             options += ["--friction-excess", str(self.friction_excess)]
         if self.predictive_obstacle:
             options.append("--predictive-obstacle")
+        if self.wheel_slip_limit:
+            options.append("--wheel-slip-limit")
         return options
 
     @property
@@ -194,6 +201,8 @@ class Case:
             identity["friction_excess"] = self.friction_excess
         if self.predictive_obstacle:
             identity["predictive_obstacle"] = True
+        if self.wheel_slip_limit:
+            identity["wheel_slip_limit"] = True
         if self.planner_rescue != "fatrop":
             identity["planner_rescue"] = self.planner_rescue
         text = json.dumps(identity, sort_keys=True, default=repr)
@@ -333,6 +342,11 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
         errors.append(f"{source}: run.predictive_obstacle: expected true or false, got "
                       f"{predictive!r}")
         predictive = False
+    wheel_slip_limit = raw_run.get("wheel_slip_limit", False)
+    if not isinstance(wheel_slip_limit, bool):
+        errors.append(f"{source}: run.wheel_slip_limit: expected true or false, got "
+                      f"{wheel_slip_limit!r}")
+        wheel_slip_limit = False
     for key in sorted(set(raw_run) - RUN_KEYS):
         errors.append(f"{source}: run: unknown key {key!r} (expected one of {sorted(RUN_KEYS)})")
     if "controller" in raw_run:
@@ -412,6 +426,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
                      controllers=controllers, mode=mode, planner_backend=backend,
                      planner_rescue=rescue, faults=faults,
                      friction_excess=friction_excess, predictive_obstacle=predictive,
+                     wheel_slip_limit=wheel_slip_limit,
                      time_limit_s=time_limit_s, search=search, source=data)
     count = len(spec.cells()) * len(controllers)
     if count > MAX_RUNS:
@@ -501,6 +516,7 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
                 faults=spec.faults, search_cell=search_cell, search_step=search_step,
                 friction_excess=spec.friction_excess if controller != "aeb" else None,
                 predictive_obstacle=spec.predictive_obstacle and controller != "aeb",
+                wheel_slip_limit=spec.wheel_slip_limit,
                 time_limit_s=spec.time_limit_s)
 
 

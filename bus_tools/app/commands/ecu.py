@@ -15,6 +15,7 @@ def cmd_ecu(args) -> int:
     from ecu.controller import ControllerSettings
     from ecu.node import EcuNode, EcuSettings
     from ecu.planner import MotionPlanner, SolverSettings
+    from ecu.wheel_slip import WheelSlipParams
     from bus_tools.can.bus import open_bus
     from bus_tools.can.node_bus import NodeBus
     from bus_tools.can.faults import FaultInjector, parse_faults
@@ -29,7 +30,8 @@ def cmd_ecu(args) -> int:
             args.controller, args.mu_hat,
             replace(ControllerSettings(),
                     solver=SolverSettings(backend=backend, rescue_backend=planner_rescue(args)),
-                    predictive_obstacle=args.predictive_obstacle))
+                    predictive_obstacle=args.predictive_obstacle,
+                    wheel_slip=WheelSlipParams() if args.wheel_slip_limit else None))
     except VariantError as exc:
         raise CliError(str(exc)) from exc
     excess_given, excess = friction_excess(args)
