@@ -24,6 +24,22 @@ needs_netns = pytest.mark.skipif(not can_unshare(),
 
 pytestmark = pytest.mark.slow
 
+WET_LEFT_CURVE = """
+name = "wet-left"
+initial_speed_kmh = 90.0
+road_half_width_m = 2.5
+end_s_m = 80.0
+friction = 0.5
+[[curvature]]
+from_s_m = 0.0
+kappa_per_m = 0.006
+[obstacle]
+from_s_m = 26.0
+to_s_m = 28.0
+edge_m = 1.0
+"""
+"""A left curve with half the tyres' friction; the ECU plans for the dry road."""
+
 
 @pytest.fixture(scope="module")
 def in_process(paper_runs):
@@ -96,6 +112,22 @@ class TestUdpMulticastTwoProcesses:
         for key in ("frames_sent", "frames_received", "rejected", "command_timeouts",
                     "latency_us_p50", "latency_us_p99"):
             assert key in summary["bus"]
+
+    def test_the_wheel_slip_limit_reaches_the_ecu_over_the_bus(self, tmp_path):
+        """``moose-hil run --wheel-slip-limit``: the ECU process releases the locked wheels
+        (docs/controller.md, the wheel-slip limit). A wet left curve the ECU believes dry
+        (tests/test_wheel_slip.py runs it in process): without the limit the car slides 4 m
+        past the outer edge, with it the car keeps the road within centimetres."""
+        runs = {}
+        for name, extra in (("locked", ()), ("limited", ("--wheel-slip-limit",))):
+            scenario = tmp_path / name / "wet.toml"
+            scenario.parent.mkdir()
+            scenario.write_text(WET_LEFT_CURVE)
+            runs[name] = run_cross_process(tmp_path / name, str(scenario), "lockstep", *extra)
+        assert runs["locked"]["ecu"]["wheel_slip_limit"] is False
+        assert runs["limited"]["ecu"]["wheel_slip_limit"] is True
+        assert runs["locked"]["max_past_edge_m"] > 2.0
+        assert runs["limited"]["max_past_edge_m"] < 0.5
 
     def test_busy_polling_changes_the_speed_of_lockstep_not_its_run(self, tmp_path):
         blocking = run_cross_process(tmp_path / "blocking", "straight")

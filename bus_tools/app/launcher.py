@@ -161,6 +161,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
         run.ecu = {"end_reason": ecu.get("end_reason"), "safe_state": ecu.get("safe_state"),
                    "controller": ecu.get("controller"), "mu_hat": ecu.get("mu_hat"),
                    "friction_excess": ecu.get("friction_excess"),
+                   "wheel_slip_limit": ecu.get("wheel_slip_limit"),
                    "planner_backend": ecu.get("planner_backend"),
                    "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
                    "rejected_by_reason": ecu.get("rejected_by_reason")}

@@ -66,6 +66,7 @@ def cmd_ecu(args) -> int:
                                       "controller": controller.kind,
                                       "mu_hat": controller.planner.mu_hat,
                                       "friction_excess": controller.friction_excess,
+                                      "wheel_slip_limit": controller.wheel_slip is not None,
                                       "planner_backend": node.planner_backend,
                                       "timing": node.timing(),
                                       "safety": (node.controller.safety_summary()
