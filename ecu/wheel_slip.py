@@ -22,9 +22,10 @@ class WheelSlipParams:
     """The wheel-slip limit's thresholds."""
 
     slip_peak: float = 0.10
-    """Braking slip ratio |kappa| from which a wheel's torque is cut back. Table 2's tyres give
-    their largest longitudinal force at |kappa| = 0.13-0.14 (docs/model.md, tyres); this starts
-    a little before it, so that the released wheel settles at its peak."""
+    """Braking slip ratio |kappa| from which a wheel's torque is cut back. Table 2's tyres
+    (the Magic Formula of docs/model.md) give their largest longitudinal force at |kappa| =
+    0.13-0.14; this starts a little before it. A wheel braked well past its road's limit
+    settles between the two thresholds (at 0.16 in the runs of docs/controller.md)."""
     slip_released: float = 0.25
     """|kappa| at which the whole torque is released; between the two the torque falls
     linearly."""
