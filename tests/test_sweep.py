@@ -846,3 +846,17 @@ def test_a_bus_run_past_its_time_limit_is_stopped_with_its_children(tmp_path):
     done = _run_with_time_limit(["/bin/sh", "-c", "echo out; echo err >&2; exit 3"],
                                 dict(os.environ), 10.0)
     assert (done.returncode, done.stdout, done.stderr) == (3, "out\n", "err\n")
+
+
+def test_a_start_without_steady_cornering_is_an_error_row_and_the_grid_goes_on():
+    """docs/campaign.md, the spec: the one invalid combination found only when a run builds its
+    plant. 110 km/h on a 0.006 1/m curve with half the tyres' friction has no steady cornering;
+    the spec is accepted, that run is a row that names why, and its neighbour starts."""
+    from bus_tools.app.campaign.runner import run_case
+    spec = parse_spec({"base": "straight",
+                       "axes": {"initial_speed_kmh": [110.0], "curvature_per_m": [0.006],
+                                "friction": [0.5, 1.0], "end_s_m": [3.0]},
+                       "run": {"controller": ["aeb"]}})
+    wet, dry = (run_case(case) for case in grid_cases(spec))
+    assert "no steady cornering" in wet["error"] and not wet["safe"]
+    assert dry["error"] is None and dry["sim_time_s"] > 0.0
