@@ -860,3 +860,23 @@ def test_a_start_without_steady_cornering_is_an_error_row_and_the_grid_goes_on()
     wet, dry = (run_case(case) for case in grid_cases(spec))
     assert "no steady cornering" in wet["error"] and not wet["safe"]
     assert dry["error"] is None and dry["sim_time_s"] > 0.0
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "examples" /
+                                         "sweeps").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_example_sweep_is_valid(path):
+    from bus_tools.app.campaign.spec import load_spec
+    spec = load_spec(path)
+    assert spec.cells() and spec.controllers
+
+
+def test_the_wet_examples_plan_for_the_dry_road_on_a_wet_one():
+    """examples/sweeps/wet07.toml and wet05.toml (docs/controller.md, the wheel-slip limit):
+    the tyres at 0.7 and 0.5 of their friction, the ECU's mu_hat the dry road's 1.07."""
+    from bus_tools.app.campaign.spec import load_spec
+    examples = Path(__file__).resolve().parents[1] / "examples" / "sweeps"
+    for name, friction in (("wet07", 0.7), ("wet05", 0.5)):
+        cases = grid_cases(load_spec(examples / f"{name}.toml"))
+        assert len(cases) == 216 * 3
+        assert {case.values["friction"] for case in cases} == {friction}
+        assert {round(case.mu_hat, 6) for case in cases} == {1.07}
