@@ -15,7 +15,7 @@ from bus_tools.can.bus import resolve_bus_config
 from bus_tools.host.netns import can_unshare, private_netns_command
 from ecu.node import EcuSettings, run_ecu
 from plant.node import PlantSettings, run_plant
-from plant.scenario import BUILTIN_SCENARIOS
+from plant.scenario import BUILTIN_SCENARIOS, scenario_to_toml
 
 MOOSE = str(Path(sys.executable).with_name("moose-hil"))
 needs_netns = pytest.mark.skipif(not can_unshare(),
@@ -23,22 +23,6 @@ needs_netns = pytest.mark.skipif(not can_unshare(),
 
 
 pytestmark = pytest.mark.slow
-
-WET_LEFT_CURVE = """
-name = "wet-left"
-initial_speed_kmh = 90.0
-road_half_width_m = 2.5
-end_s_m = 80.0
-friction = 0.5
-[[curvature]]
-from_s_m = 0.0
-kappa_per_m = 0.006
-[obstacle]
-from_s_m = 26.0
-to_s_m = 28.0
-edge_m = 1.0
-"""
-"""A left curve with half the tyres' friction; the ECU plans for the dry road."""
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +97,7 @@ class TestUdpMulticastTwoProcesses:
                     "latency_us_p50", "latency_us_p99"):
             assert key in summary["bus"]
 
-    def test_the_wheel_slip_limit_reaches_the_ecu_over_the_bus(self, tmp_path):
+    def test_the_wheel_slip_limit_reaches_the_ecu_over_the_bus(self, tmp_path, wet_left_curve):
         """``moose-hil run --wheel-slip-limit``: the ECU process releases the locked wheels
         (docs/controller.md, the wheel-slip limit). A wet left curve the ECU believes dry
         (tests/test_wheel_slip.py runs it in process): without the limit the car slides 4 m
@@ -122,7 +106,7 @@ class TestUdpMulticastTwoProcesses:
         for name, extra in (("locked", ()), ("limited", ("--wheel-slip-limit",))):
             scenario = tmp_path / name / "wet.toml"
             scenario.parent.mkdir()
-            scenario.write_text(WET_LEFT_CURVE)
+            scenario.write_text(scenario_to_toml(wet_left_curve(90.0)))
             runs[name] = run_cross_process(tmp_path / name, str(scenario), "lockstep", *extra)
         assert runs["locked"]["ecu"]["wheel_slip_limit"] is False
         assert runs["limited"]["ecu"]["wheel_slip_limit"] is True

@@ -12,7 +12,6 @@ from bus_tools.app.closed_loop import run_closed_loop
 from ecu.follower import FollowerParams
 from ecu.variants import controller_settings
 from ecu.wheel_slip import WheelSlipParams, limit_wheel_slip, slip_ratios
-from plant.scenario import scenario_from_dict
 
 GEOMETRY = FollowerParams()
 RADIUS = GEOMETRY.wheel_radius_m
@@ -74,17 +73,6 @@ def test_bad_thresholds_are_named(peak, released):
         WheelSlipParams(slip_peak=peak, slip_released=released)
 
 
-def _wet_curve(speed_kmh):
-    """The moose 26 m ahead at edge 1.0 m on a left curve (0.006 1/m, half width 2.5 m), on a
-    road with half the tyres' friction, while the ECU plans for the dry road (mu_hat 1.07):
-    no controller stops or swerves in time; what is asked is that it keeps the road."""
-    return scenario_from_dict({
-        "name": "wet", "initial_speed_kmh": speed_kmh, "road_half_width_m": 2.5,
-        "end_s_m": 80.0, "friction": 0.5,
-        "curvature": [{"from_s_m": 0.0, "kappa_per_m": 0.006}],
-        "obstacle": {"from_s_m": 26.0, "to_s_m": 28.0, "edge_m": 1.0}})
-
-
 def _worst_slip(result) -> float:
     """The most negative braking slip ratio of any wheel above 8 m/s over the ground."""
     cols = result.trace.columns()
@@ -99,12 +87,13 @@ def _worst_slip(result) -> float:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("speed_kmh", [88.0, 92.0])
-def test_on_a_wet_road_the_limit_keeps_the_wheels_turning_and_the_car_on_the_road(speed_kmh):
+def test_on_a_wet_road_the_limit_keeps_the_wheels_turning_and_the_car_on_the_road(
+        speed_kmh, wet_left_curve):
     """Without the limit the paper's follower, aiming at the dry road's friction, locks the
     wheels: the car slides on, 2.8-4.0 m past the curve's outer edge and still at 24-40 km/h at
     s = 80 m. With it the wheels keep turning near their peak slip, the same ECU keeps the road
     and brakes harder (docs/controller.md, the wheel-slip limit)."""
-    scenario = _wet_curve(speed_kmh)
+    scenario = wet_left_curve(speed_kmh)
     settings = controller_settings("paper")
     locked = run_closed_loop(scenario, settings)
     limited = run_closed_loop(scenario, replace(settings, wheel_slip=WheelSlipParams()))
