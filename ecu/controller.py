@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
 from .execution import ExecutionSettings, Solve, SolveExecution
+from .friction_estimate import FrictionEstimateParams, FrictionEstimator
 from .follower import (FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step,
                        path_feedback)
 from .planner import (MotionPlanner, Plan, PlannerParams, SolverSettings, braking_plan,
@@ -135,6 +137,12 @@ class ControllerSettings:
     in; on a road with less they lock the wheels, and a locked car slides off the road
     (docs/controller.md, the wheel-slip limit). None: the torques as the follower gives them,
     as in the paper."""
+    friction_estimate: FrictionEstimateParams | None = None
+    """Beyond the paper (``--friction-estimate``, every controller): lower mu_hat during the
+    run where the tyres show less friction, from the measured acceleration while the braked
+    wheels slip past their peak (``ecu/friction_estimate.py``). The later plans, the braking and
+    the follower's tyre friction (as ``ecu/variants.py`` scales them) then use the new mu_hat
+    (docs/controller.md, the friction estimate). None: the paper's fixed mu_hat."""
     best_effort_plans: str = "start_only"
     """Which best-effort plans (the start already outside (12c), ``Plan.best_effort``) become
     active: ``start_only``: those inside (12c) from node 2 on, where the start forces nothing
@@ -203,9 +211,20 @@ class Controller:
     """Planner schedule plus follower. ``step`` is called on every state sample."""
 
     def __init__(self, settings: ControllerSettings = ControllerSettings(),
-                 planner: MotionPlanner | None = None) -> None:
+                 planner: MotionPlanner | None = None,
+                 planner_for: Callable[[PlannerParams], MotionPlanner] | None = None) -> None:
+        """``planner_for``: the planner for other planner parameters (a lowered mu_hat,
+        ``ControllerSettings.friction_estimate``); by default one is built for each (about
+        0.3 s) and kept for the run."""
         self.settings = settings
         self.planner = planner or MotionPlanner(settings.planner, settings.solver)
+        self._planner_for = planner_for or self._build_planner
+        self._planners_built: dict = {}
+        self._initial_settings = settings
+        self.friction = (None if settings.friction_estimate is None else
+                         FrictionEstimator(settings.friction_estimate, settings.planner.mu_hat))
+        """The running friction estimate (None: mu_hat stays the settings')."""
+        self._friction_s_m: list[float] = []  # where each of its changes came
         self.follower_state = FollowerState()
         self.road: RoadKnowledge | None = None
         self.obstacle: ObstacleKnowledge | None = None
@@ -235,6 +254,42 @@ class Controller:
 
     def close(self) -> None:
         self.solves.close()
+
+    def _build_planner(self, params: PlannerParams) -> MotionPlanner:
+        planner = self._planners_built.get(params)
+        if planner is None:
+            planner = self._planners_built[params] = MotionPlanner(params, self.settings.solver)
+        return planner
+
+    def _use_mu_hat(self, mu_hat: float, s: float, speed: float) -> None:
+        """Plan and follow with ``mu_hat`` from now on (``ControllerSettings.
+        friction_estimate``): the planner's (12d)-(12f) and its braking plans, the follower's
+        lateral tyre friction muy (the slip angles (35), (36) it aims at) scaled by mu_hat over
+        the ECU's own, and ``robust``'s choice of braking alone taken again. The follower's
+        mux stays: with the wheel-slip limit each braked wheel is held at its road's peak,
+        which gamma_T of a lowered mux would not reach (on the wet grid that lost more cells
+        than it won: docs/controller.md, the friction estimate). The plan in use stays until
+        the next; the next is solved cold (the last plan's friction slack is an offset from the
+        old mu_hat)."""
+        initial = self._initial_settings
+        scale = mu_hat / initial.planner.mu_hat
+        follower = replace(initial.follower, muy=tuple(m * scale for m in initial.follower.muy))
+        planner_params = replace(self.settings.planner, mu_hat=mu_hat)
+        self.settings = replace(self.settings, planner=planner_params, follower=follower)
+        if self.settings.execution.in_planner_process:
+            # the planner process builds its own; this one only places the nodes (the same)
+            self.solves.use_planner_params(planner_params, None)
+        else:
+            self.planner = self._planner_for(planner_params)
+            self.solves.use_planner_params(planner_params, self.planner)
+        self._last_solved = None
+        if self._braking_alone and \
+                s + self._braking_alone_stops_in(speed) > self.obstacle.from_s_m:
+            # robust chose braking alone for the friction it believed in: plan again
+            log.info("robust: with mu_hat %.2f braking alone no longer stops short of the "
+                     "obstacle: planning from s=%.2f m", mu_hat, s)
+            self._braking_alone = False
+            self.schedule.handed_over = False
 
     # -- knowledge -----------------------------------------------------------------------------
     def set_road(self, road: RoadKnowledge) -> None:
@@ -481,6 +536,16 @@ class Controller:
         return fallback_reference(fb, self.settings.planner, e, sigma, speed,
                                   road.kappa_at(s), low, high, moving_off_road)
 
+    def friction_report(self) -> dict:
+        """The friction estimate's part of a run summary (``ControllerSettings.
+        friction_estimate``)."""
+        estimator = self.friction
+        return {"mu_hat_initial": estimator.initial_mu_hat, "mu_hat_final": estimator.mu_hat,
+                "friction_share": estimator.friction_share, "in_use": estimator.in_use,
+                "changes": [{"time_s": ev.time_s, "s_m": s_m, "friction_share":
+                             ev.friction_share, "mu_hat": ev.mu_hat}
+                            for ev, s_m in zip(estimator.events, self._friction_s_m)]}
+
     def safety_summary(self) -> dict:
         """The safety net's part of a run summary."""
         events = self.safety_events
@@ -502,6 +567,19 @@ class Controller:
              ) -> FollowerOutput:
         time_s = time_ns * 1e-9
         speed = math.hypot(meas.vx, meas.vy)
+        if self.friction is not None and meas.omega is not None:
+            fo = self.settings.follower
+            torque = None if self.last_output is None else self.last_output.brake_torque_nm
+            estimate = self.friction.update(time_ns, meas.vx, meas.vy, meas.r, meas.delta,
+                                            meas.omega, meas.alpha, meas.fz, torque,
+                                            fo.wheel_radius_m, fo.lx_m, fo.ly_m)
+            if estimate is not None:
+                event = self.friction.events[-1]
+                log.info("friction estimate at s=%.2f m, t=%.3f s: the road has %.3f of the dry "
+                         "road's friction (%d wheel samples); mu_hat %.3f -> %.3f", s, time_s,
+                         event.friction_share, event.samples, event.mu_hat_before, estimate)
+                self._friction_s_m.append(s)
+                self._use_mu_hat(estimate, s, speed)
         p = self.settings.planner
         self._now = (time_s, s, e, velocity_angle(meas.dpsi, meas.vx, meas.vy), speed)
         aeb = self.settings.kind == "aeb"
@@ -561,6 +639,17 @@ class Controller:
         self.last_output = out
         return out
 
+    def _braking_alone_stops_in(self, speed: float) -> float:
+        """``robust``: the distance braking alone takes to stop from ``speed``, at the
+        follower's own deceleration (gamma_T of its tyres' mean mux) after
+        ``robust_brake_delay_s``."""
+        st, initial = self.settings, self._initial_settings
+        fo = initial.follower
+        deceleration = fo.gamma_t * (sum(fo.mux) / len(fo.mux)) * fo.gravity_mps2
+        if st.planner.mu_hat != initial.planner.mu_hat:  # lowered by the friction estimate
+            deceleration *= st.planner.mu_hat / initial.planner.mu_hat
+        return speed * st.robust_brake_delay_s + speed**2 / (2 * deceleration)
+
     def _robust_detection(self, s: float, e: float, sigma: float, time_ns: int,
                           speed: float) -> None:
         """``robust`` at detection: brake as ``aeb`` does when that alone stops the car short of
@@ -568,9 +657,7 @@ class Controller:
         so that the swerve starts at once (the 2 m of straight braking cost 0.1-0.26 m of
         lateral offset at the moose: README, why the car lags its plans)."""
         st = self.settings
-        fo = st.follower
-        deceleration = fo.gamma_t * (sum(fo.mux) / len(fo.mux)) * fo.gravity_mps2
-        stopping_m = speed * st.robust_brake_delay_s + speed**2 / (2 * deceleration)
+        stopping_m = self._braking_alone_stops_in(speed)
         if s + stopping_m <= self.obstacle.from_s_m:
             log.info("robust: braking alone stops in %.1f m, %.1f m short of the obstacle",
                      stopping_m, self.obstacle.from_s_m - s - stopping_m)

@@ -276,6 +276,30 @@ def _ready_in_process() -> bool:
     return _PROCESS_PLANNER is not None
 
 
+_PROCESS_OTHER_PLANNERS: dict = {}
+"""In a planner process: the planners it built for other parameters, by them."""
+
+
+def _use_params_in_process(params: PlannerParams) -> bool:
+    """Solve the next problems with ``params`` (``SolveExecution.use_planner_params``); the
+    last plan is forgotten (its friction slack is an offset from the old mu_hat)."""
+    global _PROCESS_PLANNER, _PROCESS_LAST_PLAN
+    planner = _PROCESS_PLANNER
+    if planner.params != params:
+        _PROCESS_OTHER_PLANNERS.setdefault(planner.params, planner)
+        planner = _PROCESS_OTHER_PLANNERS.get(params) or MotionPlanner(params, planner.settings)
+        _PROCESS_PLANNER = planner
+    _PROCESS_LAST_PLAN = None
+    return True
+
+
+def _log_failure(future: "_PipeFuture") -> None:
+    try:
+        future.result()
+    except Exception as exc:  # noqa: BLE001 - nobody else waits for this call
+        log.warning("the planner process could not take new planner parameters: %r", exc)
+
+
 class _PipeFuture:
     """A call in the planner process, with the methods of ``concurrent.futures.Future`` that
     ``Solve`` and ``SolveExecution`` use. No thread completes it: the caller's own ``done``,
@@ -540,6 +564,16 @@ class SolveExecution:
                                            kappa, emin, emax, previous)
         self._last_future = future
         return Solve(future=future)
+
+    def use_planner_params(self, params: PlannerParams, planner: MotionPlanner | None) -> None:
+        """Solve the next problems with ``params`` (a lowered mu_hat: ``ControllerSettings.
+        friction_estimate``): with ``planner`` in this process, or with the planner process's
+        own for them, which it builds (about 0.3 s, once for each) before its next solve."""
+        if isinstance(self._executor, _PlannerProcess):
+            future = self._executor.submit(_use_params_in_process, params)
+            future.add_done_callback(_log_failure)
+        else:
+            self.planner = planner
 
     def solve_inline(self, start_s: float, start_state: np.ndarray, kappa: np.ndarray,
                      emin: np.ndarray, emax: np.ndarray, previous: Plan | None) -> Solve:

@@ -113,6 +113,20 @@ class TestUdpMulticastTwoProcesses:
         assert runs["locked"]["max_past_edge_m"] > 2.0
         assert runs["limited"]["max_past_edge_m"] < 0.5
 
+    def test_the_friction_estimate_reaches_the_ecu_over_the_bus(self, tmp_path, wet_left_curve):
+        """``moose-hil run --friction-estimate``: the ECU process reads the wet road's friction
+        from the wheel speeds, loads and slip angles of PLANT_STATE within the first metres,
+        and the summary says so (tests/test_friction_estimate.py runs it in process)."""
+        scenario = tmp_path / "wet.toml"
+        scenario.write_text(scenario_to_toml(wet_left_curve(90.0)))
+        summary = run_cross_process(tmp_path, str(scenario), "lockstep", "--friction-estimate")
+        report = summary["friction_estimate"]
+        assert summary["ecu"]["wheel_slip_limit"] is True  # the estimate brings the limit
+        assert report["in_use"] and report["mu_hat_initial"] == 1.07
+        assert report["friction_share"] == pytest.approx(0.5, abs=0.02)
+        assert report["changes"][0]["s_m"] < 3.0
+        assert report["mu_hat_final"] == pytest.approx(0.5)
+
     def test_busy_polling_changes_the_speed_of_lockstep_not_its_run(self, tmp_path):
         blocking = run_cross_process(tmp_path / "blocking", "straight")
         polling = run_cross_process(tmp_path / "polling", "straight", "lockstep",

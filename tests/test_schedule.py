@@ -428,6 +428,29 @@ def test_the_planner_process_needs_no_thread_in_the_ecu_and_keeps_its_last_plan(
     np.testing.assert_array_equal(by_id.primal, whole.primal)
 
 
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_a_worker_solves_with_the_planner_parameters_it_is_given(planner, worker):
+    """``SolveExecution.use_planner_params`` (a lowered mu_hat, ``ControllerSettings.
+    friction_estimate``): the next solves use them, in a thread with the planner given, in the
+    planner process with one it builds for them."""
+    from dataclasses import replace
+    wet = replace(planner.params, mu_hat=0.5)
+    execution = SolveExecution(ExecutionSettings(ExecutionMode.OVERLAPPED, worker=worker),
+                               planner, planner.params, planner.settings)
+    start_s, state, kappa, emin, emax = _problem(planner, 4.0)
+    free = np.full_like(emin, -2.5)  # no obstacle: the plan brakes at mu = mu_hat
+    try:
+        dry_plan = execution.solve(start_s, state, kappa, free, emax, previous=None).result()
+        execution.use_planner_params(wet, MotionPlanner(wet) if worker == "thread" else None)
+        wet_plan = execution.solve(start_s, state, kappa, free, emax, previous=None).result()
+    finally:
+        execution.close()
+    assert dry_plan.success and wet_plan.success
+    assert dry_plan.mu == pytest.approx(1.07, abs=1e-3)
+    assert wet_plan.mu == pytest.approx(0.5, abs=1e-3)
+    assert wet_plan.av[0] == pytest.approx(-0.5 * 9.81, rel=0.02)
+
+
 def test_a_planner_process_that_dies_fails_its_solves_with_its_exit_code(planner):
     import os
     import signal

@@ -704,6 +704,25 @@ def test_the_wheel_slip_limit_reaches_every_run_and_is_validated():
         parse_spec({"base": "straight", "run": {"wheel_slip_limit": 1}})
 
 
+def test_the_friction_estimate_reaches_every_run_with_the_wheel_slip_limit():
+    from bus_tools.app.campaign.runner import _settings
+    axes = {"initial_speed_kmh": [80.0]}
+    run = {"controller": ["paper", "robust", "aeb"]}
+    plain = grid_cases(parse_spec({"base": "straight", "axes": axes, "run": run}))
+    estimating = grid_cases(parse_spec({"base": "straight", "axes": axes,
+                                        "run": {**run, "friction_estimate": True}}))
+    assert [c.friction_estimate for c in estimating] == [True, True, True]
+    assert all(c.run_key != p.run_key for c, p in zip(estimating, plain))
+    assert all("--friction-estimate" in c.run_options() for c in estimating)
+    assert not any("--friction-estimate" in c.run_options() for c in plain)
+    # the estimate reads wheels held near their peak: the limit comes with it
+    assert all(_settings(c).friction_estimate is not None and _settings(c).wheel_slip is not None
+               for c in estimating)
+    assert all(_settings(c).friction_estimate is None for c in plain)
+    with pytest.raises(SweepSpecError, match=r"run.friction_estimate: expected true or false"):
+        parse_spec({"base": "straight", "run": {"friction_estimate": "on"}})
+
+
 def test_the_planner_rescue_reaches_the_solver_and_is_validated():
     from bus_tools.app.campaign.runner import _settings
     axes = {"initial_speed_kmh": [80.0]}

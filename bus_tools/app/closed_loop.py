@@ -90,6 +90,8 @@ def run_closed_loop(scenario: Scenario, settings: ControllerSettings = Controlle
         scenario=scenario.name, mode="in-process", interface="none", channel="none",
         outcome=world.judge.outcome(), plans=plans_summary(controller.records),
         safety=controller.safety_summary(), sim_time_s=world.time_s,
+        friction_estimate=(controller.friction_report() if controller.friction is not None
+                           else None),
         wall_time_s=time.perf_counter() - wall_start,
         end_reason=world.end_reason or "max_ticks")
     return RunResult(summary, trace, controller, world)

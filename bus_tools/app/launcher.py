@@ -110,6 +110,8 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
             ecu_cmd.append("--predictive-obstacle")
         if args.wheel_slip_limit:
             ecu_cmd.append("--wheel-slip-limit")
+        if args.friction_estimate:
+            ecu_cmd.append("--friction-estimate")
         ecu_cmd += ["--controller", args.controller]
         if args.mu_hat is not None:
             ecu_cmd += ["--mu-hat", repr(args.mu_hat)]
@@ -166,6 +168,7 @@ def _launch_in(workdir: Path, args, config: dict) -> int:
                    "frames_sent": ecu.get("frames_sent"), "rejected": ecu.get("rejected"),
                    "rejected_by_reason": ecu.get("rejected_by_reason")}
         run.safety = ecu.get("safety")  # the ECU's safety net, as in process
+        run.friction_estimate = ecu.get("friction_estimate")
         if run.faults is not None and "faults_applied" in ecu:
             run.faults["ecu"] = ecu["faults_applied"]
     from bus_tools.host.timing import verdict

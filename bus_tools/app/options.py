@@ -103,6 +103,10 @@ def add_controller_options(parser: argparse.ArgumentParser) -> None:
                         help="release a wheel's brake torque as its slip passes the tyre's peak, "
                              "as anti-lock braking does (default: the follower's torques as "
                              "they are, as in the paper; docs/controller.md)")
+    parser.add_argument("--friction-estimate", action="store_true",
+                        help="lower mu_hat during the run where the braked wheels show the road "
+                             "has less friction; turns on --wheel-slip-limit too (default: the "
+                             "paper's fixed mu_hat; docs/controller.md)")
     parser.add_argument("--controller", default="paper", choices=controller_kinds(),
                         help="paper: the paper's planner and follower (default); aeb: "
                              "straight-line braking at the friction limit, never steering")

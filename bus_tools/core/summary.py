@@ -103,6 +103,9 @@ class RunSummary:
     safety: dict | None = None
     """The ECU's safety net: plans left or refused, the fallback (``Controller.safety_summary``;
     in process, and from the ECU's report in ``moose-hil run``)."""
+    friction_estimate: dict | None = None
+    """With ``--friction-estimate``: mu_hat at the start and the end, the measured share of the
+    dry road's friction, and each change (``Controller.friction_report``)."""
     bus: dict | None = None
     """On a bus: frames sent, received and rejected, timeouts, latencies."""
     timing: dict | None = None

@@ -85,12 +85,16 @@ def _settings(case: Case):
     from ecu.controller import ControllerSettings
     from ecu.planner import SolverSettings
     from ecu.variants import controller_settings
+    from ecu.friction_estimate import FrictionEstimateParams
     from ecu.wheel_slip import WheelSlipParams
     base = replace(ControllerSettings(),
                    solver=SolverSettings(backend=case.planner_backend,
                                          rescue_backend=case.planner_rescue),
                    predictive_obstacle=case.predictive_obstacle,
-                   wheel_slip=WheelSlipParams() if case.wheel_slip_limit else None)
+                   wheel_slip=(WheelSlipParams() if case.wheel_slip_limit or
+                               case.friction_estimate else None),
+                   friction_estimate=(FrictionEstimateParams() if case.friction_estimate
+                                      else None))
     settings = controller_settings(case.controller, case.mu_hat, base)
     if case.friction_excess is not None:  # "off": every solved plan, as the paper
         settings = replace(settings, friction_excess=None if case.friction_excess == "off"
@@ -189,10 +193,13 @@ def run_case(case: Case) -> dict:
 
 
 def _run_in_process(case: Case) -> dict:
+    from dataclasses import replace
     from ecu.controller import Controller
     from bus_tools.app.closed_loop import run_closed_loop
     settings = _settings(case)
-    controller = Controller(settings, planner=_planner(settings))
+    controller = Controller(settings, planner=_planner(settings),
+                            planner_for=lambda params: _planner(replace(settings,
+                                                                        planner=params)))
     result = run_closed_loop(scenario_of(case), settings, controller=controller,
                              keep_trace=False, model=_plant_model())
     return result.summary

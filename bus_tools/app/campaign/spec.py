@@ -61,7 +61,8 @@ AXES: dict[str, str] = {
 MODES = ("in-process", "bus")
 SEARCH_KEYS = {"axis", "low", "high", "resolution"}
 RUN_KEYS = {"controller", "mode", "planner_backend", "planner_rescue", "faults",
-            "friction_excess", "predictive_obstacle", "wheel_slip_limit", "time_limit_s"}
+            "friction_excess", "predictive_obstacle", "wheel_slip_limit", "friction_estimate",
+            "time_limit_s"}
 TOP_KEYS = {"name", "base", "seed", "axes", "search", "run"}
 PLANNER_BACKENDS = ("ipopt", "ipopt-tuned", "fatrop")
 PLANNER_RESCUES = ("fatrop", "ipopt")
@@ -125,6 +126,9 @@ class SweepSpec:
     wheel_slip_limit: bool = False
     """Every run's ECU releases a wheel's brake torque past the tyre's peak slip
     (``ControllerSettings.wheel_slip``, ``--wheel-slip-limit``)."""
+    friction_estimate: bool = False
+    """Every run's ECU lowers mu_hat where the tyres show less friction
+    (``ControllerSettings.friction_estimate``, ``--friction-estimate``)."""
     time_limit_s: float = TIME_LIMIT_S
     """A run still going after this wall time, s, is stopped and kept as a row with its error
     (the engine restarts its worker; a bus run's processes are killed)."""
@@ -167,6 +171,8 @@ class Case:
     """Plan with the obstacle edge where it will be (``--predictive-obstacle``)."""
     wheel_slip_limit: bool = False
     """Release a wheel's brake torque past the tyre's peak slip (``--wheel-slip-limit``)."""
+    friction_estimate: bool = False
+    """Lower mu_hat where the tyres show less friction (``--friction-estimate``)."""
     time_limit_s: float = TIME_LIMIT_S
     """The spec's ``time_limit_s``: how a run is run, not what it is (not in ``run_key``)."""
     search_cell: int = -1
@@ -188,6 +194,8 @@ class Case:
             options.append("--predictive-obstacle")
         if self.wheel_slip_limit:
             options.append("--wheel-slip-limit")
+        if self.friction_estimate:
+            options.append("--friction-estimate")
         return options
 
     @property
@@ -203,6 +211,8 @@ class Case:
             identity["predictive_obstacle"] = True
         if self.wheel_slip_limit:
             identity["wheel_slip_limit"] = True
+        if self.friction_estimate:
+            identity["friction_estimate"] = True
         if self.planner_rescue != "fatrop":
             identity["planner_rescue"] = self.planner_rescue
         text = json.dumps(identity, sort_keys=True, default=repr)
@@ -347,6 +357,11 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
         errors.append(f"{source}: run.wheel_slip_limit: expected true or false, got "
                       f"{wheel_slip_limit!r}")
         wheel_slip_limit = False
+    friction_estimate = raw_run.get("friction_estimate", False)
+    if not isinstance(friction_estimate, bool):
+        errors.append(f"{source}: run.friction_estimate: expected true or false, got "
+                      f"{friction_estimate!r}")
+        friction_estimate = False
     for key in sorted(set(raw_run) - RUN_KEYS):
         errors.append(f"{source}: run: unknown key {key!r} (expected one of {sorted(RUN_KEYS)})")
     if "controller" in raw_run:
@@ -426,7 +441,7 @@ def parse_spec(data: dict, source: str = "sweep", base_dir: Path | None = None) 
                      controllers=controllers, mode=mode, planner_backend=backend,
                      planner_rescue=rescue, faults=faults,
                      friction_excess=friction_excess, predictive_obstacle=predictive,
-                     wheel_slip_limit=wheel_slip_limit,
+                     wheel_slip_limit=wheel_slip_limit, friction_estimate=friction_estimate,
                      time_limit_s=time_limit_s, search=search, source=data)
     count = len(spec.cells()) * len(controllers)
     if count > MAX_RUNS:
@@ -517,6 +532,7 @@ def make_case(spec: SweepSpec, index: int, cell: dict[str, float], controller: s
                 friction_excess=spec.friction_excess if controller != "aeb" else None,
                 predictive_obstacle=spec.predictive_obstacle and controller != "aeb",
                 wheel_slip_limit=spec.wheel_slip_limit,
+                friction_estimate=spec.friction_estimate,
                 time_limit_s=spec.time_limit_s)
 
 

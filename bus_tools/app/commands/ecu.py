@@ -15,6 +15,7 @@ def cmd_ecu(args) -> int:
     from ecu.controller import ControllerSettings
     from ecu.node import EcuNode, EcuSettings
     from ecu.planner import MotionPlanner, SolverSettings
+    from ecu.friction_estimate import FrictionEstimateParams
     from ecu.wheel_slip import WheelSlipParams
     from bus_tools.can.bus import open_bus
     from bus_tools.can.node_bus import NodeBus
@@ -31,7 +32,11 @@ def cmd_ecu(args) -> int:
             replace(ControllerSettings(),
                     solver=SolverSettings(backend=backend, rescue_backend=planner_rescue(args)),
                     predictive_obstacle=args.predictive_obstacle,
-                    wheel_slip=WheelSlipParams() if args.wheel_slip_limit else None))
+                    # the estimate reads wheels held near their peak: it needs the limit
+                    wheel_slip=(WheelSlipParams() if args.wheel_slip_limit or
+                                args.friction_estimate else None),
+                    friction_estimate=(FrictionEstimateParams() if args.friction_estimate
+                                       else None)))
     except VariantError as exc:
         raise CliError(str(exc)) from exc
     excess_given, excess = friction_excess(args)
@@ -67,6 +72,10 @@ def cmd_ecu(args) -> int:
                                       "mu_hat": controller.planner.mu_hat,
                                       "friction_excess": controller.friction_excess,
                                       "wheel_slip_limit": controller.wheel_slip is not None,
+                                      "friction_estimate": (
+                                          node.controller.friction_report()
+                                          if node.controller is not None and
+                                          node.controller.friction is not None else None),
                                       "planner_backend": node.planner_backend,
                                       "timing": node.timing(),
                                       "safety": (node.controller.safety_summary()
