@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .constraints import ObstacleKnowledge, RoadKnowledge, drivable_bounds
-from .execution import ExecutionSettings, Solve, SolveExecution
+from .execution import ExecutionSettings, Solve, SolveExecution, other_planner
 from .friction_estimate import FrictionEstimateParams, FrictionEstimator
 from .follower import (FollowerOutput, FollowerParams, FollowerState, Measurement, follower_step,
                        path_feedback)
@@ -138,11 +138,12 @@ class ControllerSettings:
     (docs/controller.md, the wheel-slip limit). None: the torques as the follower gives them,
     as in the paper."""
     friction_estimate: FrictionEstimateParams | None = None
-    """Beyond the paper (``--friction-estimate``, every controller): lower mu_hat during the
-    run where the tyres show less friction, from the measured acceleration while the braked
-    wheels slip past their peak (``ecu/friction_estimate.py``). The later plans, the braking and
-    the follower's tyre friction (as ``ecu/variants.py`` scales them) then use the new mu_hat
-    (docs/controller.md, the friction estimate). None: the paper's fixed mu_hat."""
+    """Beyond the paper (``--friction-estimate``, every controller; with ``wheel_slip``): lower
+    mu_hat during the run to what the braked wheels that slip past their tyre's peak show the
+    road gives (``ecu/friction_estimate.py``). The later plans, the braking plans, the
+    follower's lateral tyre friction and ``robust``'s choice of braking alone then use it
+    (``Controller._use_mu_hat``; docs/controller.md, the friction estimate from the wheels).
+    None: the paper's fixed mu_hat."""
     best_effort_plans: str = "start_only"
     """Which best-effort plans (the start already outside (12c), ``Plan.best_effort``) become
     active: ``start_only``: those inside (12c) from node 2 on, where the start forces nothing
@@ -214,10 +215,17 @@ class Controller:
                  planner: MotionPlanner | None = None,
                  planner_for: Callable[[PlannerParams], MotionPlanner] | None = None) -> None:
         """``planner_for``: the planner for other planner parameters (a lowered mu_hat,
-        ``ControllerSettings.friction_estimate``); by default one is built for each (about
-        0.3 s) and kept for the run."""
+        ``ControllerSettings.friction_estimate``); by default one is built for each
+        (``execution.other_planner``, about 1 s) and kept for the run. In real time
+        (``ExecutionSettings.deadline``) every one the estimate can ask for is built here,
+        before the loop's clock starts (or in the planner process, at its start)."""
+        if settings.friction_estimate is not None and settings.wheel_slip is None:
+            raise ValueError("friction estimate: expected the wheel-slip limit with it "
+                             "(ControllerSettings.wheel_slip): it reads wheels held near their "
+                             "peak, and locked wheels say nothing")
         self.settings = settings
         self.planner = planner or MotionPlanner(settings.planner, settings.solver)
+        self._initial_planner = self.planner
         self._planner_for = planner_for or self._build_planner
         self._planners_built: dict = {}
         self._initial_settings = settings
@@ -236,8 +244,17 @@ class Controller:
                                        settings.handover_speed_mps,
                                        deadline=settings.execution.deadline)
         """When plans are triggered and become active (``ecu/schedule.py``)."""
+        estimate = settings.friction_estimate
+        other_params = () if estimate is None or not settings.execution.deadline else tuple(
+            replace(settings.planner, mu_hat=value)
+            for value in estimate.values_below(settings.planner.mu_hat))
+        if not settings.execution.in_planner_process:
+            for params in other_params:
+                self._planner_for(params)
         self.solves = SolveExecution(settings.execution, self.planner, settings.planner,
-                                     settings.solver)
+                                     settings.solver,
+                                     other_params if settings.execution.in_planner_process
+                                     else ())
         """How they are solved (``ecu/execution.py``)."""
         self._solve: Solve | None = None  # the pending plan's solve
         self._last_solved: Plan | None = None
@@ -258,7 +275,7 @@ class Controller:
     def _build_planner(self, params: PlannerParams) -> MotionPlanner:
         planner = self._planners_built.get(params)
         if planner is None:
-            planner = self._planners_built[params] = MotionPlanner(params, self.settings.solver)
+            planner = self._planners_built[params] = other_planner(params, self.settings.solver)
         return planner
 
     def _use_mu_hat(self, mu_hat: float, s: float, speed: float) -> None:
@@ -280,7 +297,8 @@ class Controller:
             # the planner process builds its own; this one only places the nodes (the same)
             self.solves.use_planner_params(planner_params, None)
         else:
-            self.planner = self._planner_for(planner_params)
+            self.planner = (self._initial_planner if planner_params == initial.planner
+                            else self._planner_for(planner_params))
             self.solves.use_planner_params(planner_params, self.planner)
         self._last_solved = None
         if self._braking_alone and \

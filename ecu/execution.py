@@ -194,10 +194,21 @@ _PROCESS_LAST_PLAN: Plan | None = None
 warm start instead of sending it back (``_PlannerProcess.submit_solve``)."""
 
 
-def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettings) -> None:
-    """A planner process: normal scheduling, its own planner, built and warmed up once. It
-    dies with the ECU (which may be killed, or stop dead by fault injection) and leaves Ctrl-C
-    to the ECU, which shuts it down."""
+def other_planner(params: PlannerParams, solver: SolverSettings) -> MotionPlanner:
+    """A planner for other parameters than the ECU started with (a lowered mu_hat,
+    ``ControllerSettings.friction_estimate``), never compiled: the JIT of a new NLP takes
+    50-90 s (fatrop, measured on 2 vCPUs), far beyond a run; without it one builds in about
+    1 s."""
+    from dataclasses import replace
+    return MotionPlanner(params, replace(solver, jit=False))
+
+
+def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettings,
+                          other_params: tuple[PlannerParams, ...] = ()) -> None:
+    """A planner process: normal scheduling, its own planner, built and warmed up once, and
+    one for each of ``other_params`` (``other_planner``). It dies with the ECU (which may be
+    killed, or stop dead by fault injection) and leaves Ctrl-C to the ECU, which shuts it
+    down."""
     global _PROCESS_PLANNER
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -212,15 +223,18 @@ def _planner_process_init(nice: int, params: PlannerParams, solver: SolverSettin
     _planner_thread_init(nice)
     _PROCESS_PLANNER = MotionPlanner(params, solver)
     _PROCESS_PLANNER.warm_up()
+    for other in other_params:
+        _PROCESS_OTHER_PLANNERS[other] = other_planner(other, solver)
 
 
 def _planner_process_main(connection, nice: int, params: PlannerParams,
-                          solver: SolverSettings) -> None:
+                          solver: SolverSettings,
+                          other_params: tuple[PlannerParams, ...] = ()) -> None:
     """The planner process's only thread: build the planner, then answer each call that comes
     over ``connection`` in order, ``(ok, result or exception)``, until ``None`` or the ECU's
     end closes."""
     try:
-        _planner_process_init(nice, params, solver)
+        _planner_process_init(nice, params, solver, other_params)
         broken = None
     except Exception as exc:  # noqa: BLE001 - every call then fails with it
         log.exception("the planner process's start failed")
@@ -287,7 +301,10 @@ def _use_params_in_process(params: PlannerParams) -> bool:
     planner = _PROCESS_PLANNER
     if planner.params != params:
         _PROCESS_OTHER_PLANNERS.setdefault(planner.params, planner)
-        planner = _PROCESS_OTHER_PLANNERS.get(params) or MotionPlanner(params, planner.settings)
+        planner = _PROCESS_OTHER_PLANNERS.get(params)
+        if planner is None:
+            planner = _PROCESS_OTHER_PLANNERS[params] = other_planner(params,
+                                                                      _PROCESS_PLANNER.settings)
         _PROCESS_PLANNER = planner
     _PROCESS_LAST_PLAN = None
     return True
@@ -353,7 +370,8 @@ class _PlannerProcess:
     is read and unpickled by the first ``done`` or ``result`` that finds it. Calls are answered
     in order."""
 
-    def __init__(self, nice: int, params: PlannerParams, solver: SolverSettings) -> None:
+    def __init__(self, nice: int, params: PlannerParams, solver: SolverSettings,
+                 other_params: tuple[PlannerParams, ...] = ()) -> None:
         import multiprocessing
         import select
         # spawn, not fork: the node may run threads (the recorder's) that fork would copy in
@@ -361,7 +379,8 @@ class _PlannerProcess:
         context = multiprocessing.get_context("spawn")
         self._connection, child_end = context.Pipe()
         self.process = context.Process(target=_planner_process_main, name="moose-hil-planner",
-                                       args=(child_end, nice, params, solver), daemon=True)
+                                       args=(child_end, nice, params, solver, other_params),
+                                       daemon=True)
         # with one BLAS thread from its start (it inherits this environment): the planner pins
         # casadi's OpenBLAS to one thread anyway (bus_tools.host.blas), and numpy's server
         # thread, made at import while the process still had the real-time loop's SCHED_FIFO,
@@ -513,14 +532,18 @@ class SolveExecution:
     here, before the loop's clock starts, and stopped by ``close``."""
 
     def __init__(self, settings: ExecutionSettings, planner: MotionPlanner,
-                 params: PlannerParams, solver: SolverSettings) -> None:
+                 params: PlannerParams, solver: SolverSettings,
+                 other_params: tuple[PlannerParams, ...] = ()) -> None:
+        """``other_params``: planner parameters a planner process may be asked for later
+        (``use_planner_params``), built at its start (``other_planner``)."""
         self.settings = settings
         self.planner = planner
         self._executor: _DaemonThreadExecutor | _PlannerProcess | None = None
         self._last_future: concurrent.futures.Future | _PipeFuture | None = None
         if settings.in_planner_process:
             # started, and its planner built, now, not at the first trigger
-            self._executor = _PlannerProcess(settings.worker_nice, params, solver)
+            self._executor = _PlannerProcess(settings.worker_nice, params, solver,
+                                             tuple(other_params))
             try:
                 ready = self._executor.submit(_ready_in_process).result(
                     timeout=PLANNER_PROCESS_START_TIMEOUT_S)

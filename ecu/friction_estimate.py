@@ -78,6 +78,10 @@ class FrictionEstimateParams:
     """... and above -this: a wheel slipping more is sliding or locked."""
     hold_s: float = 0.02
     """How long a wheel must stay past the peak before it counts (20 steps of 1 ms)."""
+    min_samples: int = 20
+    """The estimate comes into use only from this many wheel samples on (5 ms of four wheels):
+    over the bus in real time the first few, with the torque of a step that the plant may
+    have applied a step late, moved the first estimate by a step of 0.05 and back."""
     dry_mu_hat: float = 1.07
     """The mu_hat of Table 2's dry road (Table 3): the estimate is this times the measured
     share of the dry road's friction."""
@@ -99,6 +103,13 @@ class FrictionEstimateParams:
     tyres: tuple[TyreShape, TyreShape] = field(default=(FRONT_TYRE_SHAPE, REAR_TYRE_SHAPE))
     """The front and the rear tyre's shape."""
 
+    def values_below(self, mu_hat: float) -> tuple[float, ...]:
+        """Every mu_hat the estimate can give below the ECU's ``mu_hat`` (the planners a real-
+        time ECU builds before its run)."""
+        top = math.floor(mu_hat / self.step + 1e-9)
+        values = {max(self.min_mu_hat, round(k * self.step, 9)) for k in range(top, 0, -1)}
+        return tuple(sorted((v for v in values if v < mu_hat), reverse=True))
+
     def __post_init__(self) -> None:
         if not 0.0 < self.slip_saturated < self.slip_locked <= 1.0:
             raise ValueError(f"friction estimate: expected 0 < slip_saturated < slip_locked "
@@ -108,9 +119,10 @@ class FrictionEstimateParams:
                              f"within (0, 1]")
         if not (self.hold_s >= 0.0 and self.step > 0.0 and self.min_mu_hat > 0.0
                 and self.dry_mu_hat > 0.0 and self.wheel_inertia_kgm2 >= 0.0
-                and self.min_force_per_load > 0.0):
+                and self.min_force_per_load > 0.0 and self.min_samples >= 1):
             raise ValueError("friction estimate: expected hold_s >= 0, step, min_mu_hat, "
-                             "dry_mu_hat and min_force_per_load > 0, wheel_inertia_kgm2 >= 0")
+                             "dry_mu_hat and min_force_per_load > 0, wheel_inertia_kgm2 >= 0, "
+                             "min_samples >= 1")
 
 
 @dataclass(frozen=True)
@@ -177,16 +189,17 @@ class FrictionEstimator:
             self._share_sum += force_n / (fz_n[i] * dry)
             self._samples += 1
             counted += 1
-        if not counted:
+        if not counted or self._samples < p.min_samples:
             return None
         share = self._share_sum / self._samples
         candidate = p.dry_mu_hat * share
         if not self.in_use and candidate >= p.lower_below * self.initial_mu_hat:
             return None
         self.in_use = True
-        # rounded down to a step (the small offset keeps an exact multiple where it is)
-        estimate = min(self.initial_mu_hat,
-                       max(p.min_mu_hat, math.floor(candidate / p.step + 1e-9) * p.step))
+        # rounded down to a step (the small offset keeps an exact multiple where it is; round:
+        # 0.7, not 0.7000000000000001, the same values as values_below)
+        estimate = min(self.initial_mu_hat, max(
+            p.min_mu_hat, round(math.floor(candidate / p.step + 1e-9) * p.step, 9)))
         if estimate == self.mu_hat:
             return None
         self.events.append(FrictionEvent(time_ns * 1e-9, share, self._samples, self.mu_hat,

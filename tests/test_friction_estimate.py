@@ -70,8 +70,8 @@ def test_wheels_past_their_peak_give_the_roads_share_of_the_dry_friction(frictio
     # 1.07 x friction, rounded down to 0.05 (the offset in floor keeps 0.7 x 1.07 = 0.749 at 0.70)
     assert changes and changes[-1][1] == pytest.approx(mu_hat)
     assert estimator.mu_hat == pytest.approx(mu_hat) and estimator.in_use
-    # after hold_s (20 ms) past the peak, not before
-    assert changes[0][0] == 21
+    # after hold_s (20 ms) past the peak and min_samples (20: five steps of four wheels)
+    assert changes[0][0] == 25
 
 
 def test_the_dry_road_changes_nothing():
@@ -106,10 +106,16 @@ def test_the_estimate_never_rises_above_the_ecus_mu_hat_and_follows_the_mean():
 
 @pytest.mark.parametrize("overrides, named", [
     ({"slip_saturated": 0.6}, "slip_saturated"), ({"lower_below": 1.5}, "lower_below"),
-    ({"step": 0.0}, "step"), ({"hold_s": -1.0}, "hold_s")])
+    ({"step": 0.0}, "step"), ({"hold_s": -1.0}, "hold_s"), ({"min_samples": 0}, "min_samples")])
 def test_bad_parameters_are_named(overrides, named):
     with pytest.raises(ValueError, match=named):
         FrictionEstimateParams(**overrides)
+
+
+def test_the_estimate_without_the_wheel_slip_limit_is_refused():
+    settings = replace(ControllerSettings(), friction_estimate=FrictionEstimateParams())
+    with pytest.raises(ValueError, match="expected the wheel-slip limit"):
+        Controller(settings)
 
 
 def _settings(kind="paper", estimate=True):
@@ -179,3 +185,15 @@ def test_robust_plans_again_where_braking_alone_stops_short_only_on_the_dry_road
     assert summary["plans"]["count"] > 0
     assert not summary["collision"] and not summary["off_road"]
     assert summary["min_obstacle_clearance_m"] > 0.2
+
+
+def test_a_real_time_ecu_has_every_planner_the_estimate_can_ask_for_before_its_run():
+    """In real time a planner built during the run would hold the loop (or the planner process)
+    for about a second: every value ``values_below`` gives is the only one the estimate takes."""
+    params = FrictionEstimateParams()
+    values = params.values_below(1.07)
+    assert values[0] == 1.05 and values[-1] == params.min_mu_hat and len(values) == 18
+    for friction in (0.89, 0.8, 0.61, 0.5, 0.37, 0.25, 0.1):
+        estimator = _estimator()
+        _feed(estimator, friction, (-0.15,) * 4)
+        assert estimator.in_use and estimator.mu_hat in values, friction

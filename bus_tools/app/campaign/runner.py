@@ -197,8 +197,10 @@ def _run_in_process(case: Case) -> dict:
     from ecu.controller import Controller
     from bus_tools.app.closed_loop import run_closed_loop
     settings = _settings(case)
+    # a lowered mu_hat's planner (--friction-estimate), never compiled: execution.other_planner
+    uncompiled = replace(settings, solver=replace(settings.solver, jit=False))
     controller = Controller(settings, planner=_planner(settings),
-                            planner_for=lambda params: _planner(replace(settings,
+                            planner_for=lambda params: _planner(replace(uncompiled,
                                                                         planner=params)))
     result = run_closed_loop(scenario_of(case), settings, controller=controller,
                              keep_trace=False, model=_plant_model())
