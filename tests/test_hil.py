@@ -127,6 +127,20 @@ class TestUdpMulticastTwoProcesses:
         assert report["changes"][0]["s_m"] < 3.0
         assert report["mu_hat_final"] == pytest.approx(0.5)
 
+    def test_the_friction_estimate_in_real_time_has_its_planners_before_the_run(
+            self, tmp_path, wet_left_curve):
+        """Real time: the planner process builds every planner the estimate can ask for at its
+        start; one built at the change (a compiled one took 50-90 s) left the ECU waiting for
+        its planner process at the end, and the ECU failed. Only the estimate is checked
+        here, not the timing (the machine is shared)."""
+        scenario = tmp_path / "wet.toml"
+        scenario.write_text(scenario_to_toml(wet_left_curve(90.0)))
+        summary = run_cross_process(tmp_path, str(scenario), "realtime", "--friction-estimate")
+        report = summary["friction_estimate"]
+        assert summary["processes"] == {"plant_exit": 0, "ecu_exit": 0}
+        assert report["in_use"] and report["mu_hat_final"] == pytest.approx(0.5)
+        assert summary["plans"]["count"] > 10
+
     def test_busy_polling_changes_the_speed_of_lockstep_not_its_run(self, tmp_path):
         blocking = run_cross_process(tmp_path / "blocking", "straight")
         polling = run_cross_process(tmp_path / "polling", "straight", "lockstep",

@@ -432,11 +432,12 @@ def test_the_planner_process_needs_no_thread_in_the_ecu_and_keeps_its_last_plan(
 def test_a_worker_solves_with_the_planner_parameters_it_is_given(planner, worker):
     """``SolveExecution.use_planner_params`` (a lowered mu_hat, ``ControllerSettings.
     friction_estimate``): the next solves use them, in a thread with the planner given, in the
-    planner process with one it builds for them."""
+    planner process with the one it built at its start (``other_params``)."""
     from dataclasses import replace
     wet = replace(planner.params, mu_hat=0.5)
     execution = SolveExecution(ExecutionSettings(ExecutionMode.OVERLAPPED, worker=worker),
-                               planner, planner.params, planner.settings)
+                               planner, planner.params, planner.settings,
+                               other_params=(wet,) if worker == "process" else ())
     start_s, state, kappa, emin, emax = _problem(planner, 4.0)
     free = np.full_like(emin, -2.5)  # no obstacle: the plan brakes at mu = mu_hat
     try:
