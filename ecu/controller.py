@@ -285,9 +285,9 @@ class Controller:
         the ECU's own, and ``robust``'s choice of braking alone taken again. The follower's
         mux stays: with the wheel-slip limit each braked wheel is held at its road's peak,
         which gamma_T of a lowered mux would not reach (on the wet grid that lost more cells
-        than it won: docs/controller.md, the friction estimate). The plan in use stays until
-        the next; the next is solved cold (the last plan's friction slack is an offset from the
-        old mu_hat)."""
+        than it won: docs/controller.md, the friction estimate from the wheels). The plan in
+        use stays until the next; the next is solved cold (the last plan's friction slack is an
+        offset from the old mu_hat)."""
         initial = self._initial_settings
         scale = mu_hat / initial.planner.mu_hat
         follower = replace(initial.follower, muy=tuple(m * scale for m in initial.follower.muy))

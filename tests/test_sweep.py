@@ -719,6 +719,14 @@ def test_the_friction_estimate_reaches_every_run_with_the_wheel_slip_limit():
     assert all(_settings(c).friction_estimate is not None and _settings(c).wheel_slip is not None
                for c in estimating)
     assert all(_settings(c).friction_estimate is None for c in plain)
+    from bus_tools.app.campaign.runner import outcome
+    summary = {"min_obstacle_clearance_m": 0.3, "max_abs_e_m": 1.5, "collision": False,
+               "off_road": False, "final_speed_kmh": 3.0, "sim_time_s": 2.0,
+               "end_reason": "stopped", "plans": {"count": 9},
+               "friction_estimate": {"mu_hat_final": 0.55}}
+    assert outcome(estimating[0], summary)["mu_hat_final"] == 0.55
+    del summary["friction_estimate"]
+    assert outcome(plain[0], summary)["mu_hat_final"] is None
     with pytest.raises(SweepSpecError, match=r"run.friction_estimate: expected true or false"):
         parse_spec({"base": "straight", "run": {"friction_estimate": "on"}})
 

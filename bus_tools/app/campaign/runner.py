@@ -270,7 +270,7 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
                     "off_road": None, "final_speed_kmh": None, "max_past_road_edge_m": None,
                     "off_road_distance_m": None, "off_road_time_s": None,
                     "end_reason": None, "plans_count": None, "plans_failed": None,
-                    "plans_missed": None, "runaway": None, "sim_time_s": None, "safe": False,
+                    "mu_hat_final": None, "plans_missed": None, "runaway": None, "sim_time_s": None, "safe": False,
                     "error": error})
         return row
     plans = summary.get("plans", {})
@@ -299,6 +299,8 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
         "end_reason": end_reason,
         "plans_count": int(plans.get("count", 0)),
         "plans_failed": int(plans.get("failed", 0)),
+        # the friction estimate's last mu_hat (--friction-estimate; null without it)
+        "mu_hat_final": (summary.get("friction_estimate") or {}).get("mu_hat_final"),
         "plans_missed": int(plans.get("missed", 0)),
         "runaway": bool(past_edge > RUNAWAY_PAST_EDGE_M or not stopped_or_ended),
         "sim_time_s": float(summary["sim_time_s"]),
