@@ -62,6 +62,29 @@ def _feed(estimator, friction, slips, alpha=0.04, steps=40, vx=25.0, start_ns=0)
     return changes
 
 
+@pytest.mark.parametrize("inertia_kgm2, exact", [(2.0, True), (0.0, False)])
+def test_the_wheels_own_spin_inertia_is_taken_out_of_the_brake_torque(inertia_kgm2, exact):
+    """A car slowing at 8 m/s^2, each wheel at constant slip: I_w omega_dot (about 45 N m) of
+    the torque decelerates the wheel, the rest is the road's force (59)."""
+    vehicle = VehicleParams()
+    estimator = _estimator(wheel_inertia_kgm2=inertia_kgm2)
+    slips, alpha, friction, decel = (-0.15, -0.18, -0.13, -0.2), 0.04, 0.6, 8.0
+    for k in range(40):
+        vx = 25.0 - decel * k * 1e-3
+        omega = tuple(vx * (1.0 + s) / RADIUS for s in slips)
+        torque = []
+        for i, s in enumerate(slips):
+            fx, _ = _magic_formula(vehicle, i, s, alpha, friction)
+            omega_dot = -decel * (1.0 + s) / RADIUS
+            torque.append(RADIUS * float(ca.evalf(fx)) * FZ_N[i] + 2.0 * omega_dot)
+        estimator.update(k * 1_000_000, vx, 0.0, 0.0, 0.0, omega, (alpha,) * 4, FZ_N,
+                         tuple(torque), RADIUS, GEOMETRY.lx_m, GEOMETRY.ly_m)
+    if exact:
+        assert estimator.friction_share == pytest.approx(friction, abs=1e-6)
+    else:  # the whole torque counted as the road's force: an overestimate
+        assert estimator.friction_share > friction * 1.01
+
+
 @pytest.mark.parametrize("friction, mu_hat", [(0.5, 0.50), (0.7, 0.70), (0.3, 0.30)])
 def test_wheels_past_their_peak_give_the_roads_share_of_the_dry_friction(friction, mu_hat):
     estimator = _estimator()
