@@ -17,7 +17,8 @@ finds the road's grip: there the force hardly depends on the slip, so an error i
 shape hardly moves the estimate, while below the peak it is the slope that decides. A locked
 wheel says nothing either (``slip_locked``): its spin balance no longer holds. The estimate is
 ``dry_mu_hat`` times the mean share of the wheels counted so far, rounded down to a step and
-never above the ECU's own mu_hat; it comes into use once it is below ``lower_below`` of that.
+never above the ECU's own mu_hat; it comes into use once it is below ``lower_below`` of that,
+and from then on rises a step only once clear of it by ``rise_hysteresis``.
 
 The ECU knows the tyre's shape here exactly as the plant has it (Table 2); only the road's
 friction is unknown. That is the estimate's assumption, and its limit (docs/controller.md).
@@ -90,6 +91,12 @@ class FrictionEstimateParams:
     step: float = 0.05
     """mu_hat is rounded down to a multiple of this, so that a run uses a few planners, each
     built once."""
+    rise_hysteresis: float = 0.025
+    """Once in use, mu_hat goes back up a step only where the estimate is this much above it
+    (it goes down as soon as it is below). Without it a road whose estimate sits on a step
+    (0.7 of the dry road's friction: 1.07 x 0.7 = 0.749) switches planners every
+    few samples: with wheel speeds 0.1 rad/s noisy, 0.70 and 0.75 alternated 318 times in one
+    run (docs/controller.md, the friction estimate from the wheels)."""
     min_mu_hat: float = 0.2
     """The estimate never goes below this."""
     min_speed_mps: float = 5.0
@@ -117,6 +124,9 @@ class FrictionEstimateParams:
         if not 0.0 < self.lower_below <= 1.0:
             raise ValueError(f"friction estimate: lower_below {self.lower_below!r}: expected "
                              f"within (0, 1]")
+        if not 0.0 <= self.rise_hysteresis < self.step:
+            raise ValueError(f"friction estimate: rise_hysteresis {self.rise_hysteresis!r}: "
+                             f"expected within [0, step {self.step!r})")
         if not (self.hold_s >= 0.0 and self.step > 0.0 and self.min_mu_hat > 0.0
                 and self.dry_mu_hat > 0.0 and self.wheel_inertia_kgm2 >= 0.0
                 and self.min_force_per_load > 0.0 and self.min_samples >= 1):
@@ -153,6 +163,14 @@ class FrictionEstimator:
         self._samples = 0
         self._saturated_since_ns: list[int | None] = [None] * 4
         self._last: tuple[int, tuple] | None = None  # time and wheel speeds of the last sample
+
+    def _rounded(self, candidate: float) -> float:
+        """``candidate`` rounded down to a step, within [min_mu_hat, the ECU's mu_hat] (the
+        small offset keeps an exact multiple where it is; round: 0.7, not 0.7000000000000001,
+        the same values as ``values_below``)."""
+        p = self.params
+        return min(self.initial_mu_hat, max(
+            p.min_mu_hat, round(math.floor(candidate / p.step + 1e-9) * p.step, 9)))
 
     @property
     def friction_share(self) -> float | None:
@@ -195,11 +213,11 @@ class FrictionEstimator:
         candidate = p.dry_mu_hat * share
         if not self.in_use and candidate >= p.lower_below * self.initial_mu_hat:
             return None
+        estimate = self._rounded(candidate)
+        if self.in_use and estimate > self.mu_hat:
+            # up only once clear of the step by rise_hysteresis (down at once)
+            estimate = max(self.mu_hat, self._rounded(candidate - p.rise_hysteresis))
         self.in_use = True
-        # rounded down to a step (the small offset keeps an exact multiple where it is; round:
-        # 0.7, not 0.7000000000000001, the same values as values_below)
-        estimate = min(self.initial_mu_hat, max(
-            p.min_mu_hat, round(math.floor(candidate / p.step + 1e-9) * p.step, 9)))
         if estimate == self.mu_hat:
             return None
         self.events.append(FrictionEvent(time_ns * 1e-9, share, self._samples, self.mu_hat,

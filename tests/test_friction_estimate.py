@@ -7,6 +7,7 @@ import itertools
 from dataclasses import replace
 
 import casadi as ca
+import numpy as np
 import pytest
 
 from bus_tools.app.closed_loop import run_closed_loop
@@ -127,9 +128,32 @@ def test_the_estimate_never_rises_above_the_ecus_mu_hat_and_follows_the_mean():
     assert estimator.mu_hat == 0.8  # capped at the ECU's own
 
 
+@pytest.mark.parametrize("rise_hysteresis, after_the_wetter, after_the_drier", [
+    (0.025, 0.70, 0.75), (0.0, 0.75, 0.80)])
+def test_once_in_use_the_estimate_rises_a_step_only_clear_of_it(rise_hysteresis,
+                                                                after_the_wetter,
+                                                                after_the_drier):
+    """A road whose estimate sits on a step must not switch planners back and forth
+    (``rise_hysteresis``): up only once clear of the step by it, down at once."""
+    estimator = _estimator(rise_hysteresis=rise_hysteresis)
+    _feed(estimator, 0.695, (-0.15,) * 4)  # 1.07 x 0.695 = 0.744: 0.70
+    assert estimator.mu_hat == pytest.approx(0.70)
+    # the mean share goes to 0.709: 1.07 x 0.709 = 0.759, a step up, but within 0.025 of it
+    _feed(estimator, 0.71, (-0.15,) * 4, steps=400, start_ns=10**9)
+    assert estimator.friction_share == pytest.approx(0.7093, abs=1e-4)
+    assert estimator.mu_hat == pytest.approx(after_the_wetter)
+    # mean 0.753: 0.806, clear of 0.75 by more than 0.025, not of 0.80
+    _feed(estimator, 0.80, (-0.15,) * 4, steps=400, start_ns=2 * 10**9)
+    assert estimator.mu_hat == pytest.approx(after_the_drier)
+    # and down at once: mean 0.695 (0.744)
+    _feed(estimator, 0.6, (-0.15,) * 4, steps=500, start_ns=3 * 10**9)
+    assert estimator.friction_share < 0.7 and estimator.mu_hat == pytest.approx(0.70)
+
+
 @pytest.mark.parametrize("overrides, named", [
     ({"slip_saturated": 0.6}, "slip_saturated"), ({"lower_below": 1.5}, "lower_below"),
-    ({"step": 0.0}, "step"), ({"hold_s": -1.0}, "hold_s"), ({"min_samples": 0}, "min_samples")])
+    ({"step": 0.0}, "step"), ({"hold_s": -1.0}, "hold_s"), ({"min_samples": 0}, "min_samples"),
+    ({"rise_hysteresis": 0.05}, "rise_hysteresis")])
 def test_bad_parameters_are_named(overrides, named):
     with pytest.raises(ValueError, match=named):
         FrictionEstimateParams(**overrides)
@@ -188,6 +212,41 @@ def test_on_a_wet_road_the_ecu_finds_the_friction_within_the_first_metres(wet_le
         tuple(m * scale for m in FollowerParams().muy))
     # the wheel-slip limit holds the braked wheels at the road's peak: mux stays
     assert controller.settings.follower.mux == FollowerParams().mux
+
+
+class _NoisyWheelSpeeds(Controller):
+    """A controller whose wheel speeds carry Gaussian noise of ``sigma_radps`` on every sample
+    (the estimate's assumption is noise-free wheel speeds: docs/controller.md)."""
+
+    def __init__(self, settings, sigma_radps, seed):
+        super().__init__(settings)
+        self._rng, self._sigma = np.random.default_rng(seed), sigma_radps
+
+    def step(self, time_ns, s, e, meas, dt_s):
+        noisy = tuple(w + self._rng.normal(0.0, self._sigma) for w in meas.omega)
+        return super().step(time_ns, s, e, replace(meas, omega=noisy), dt_s)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rise_hysteresis, most_changes", [(0.025, 2), (0.0, None)])
+def test_noisy_wheel_speeds_on_a_step_do_not_switch_planners_back_and_forth(
+        wet_left_curve, rise_hysteresis, most_changes):
+    """At 0.7 of the dry road's friction the estimate sits on a step (1.07 x 0.7 = 0.749):
+    with the wheel speeds 0.1 rad/s noisy it switched between 0.70 and 0.75 hundreds of times
+    in a run before ``rise_hysteresis``."""
+    estimate = FrictionEstimateParams(rise_hysteresis=rise_hysteresis)
+    settings = replace(_settings(), friction_estimate=estimate)
+    controller = _NoisyWheelSpeeds(settings, sigma_radps=0.1, seed=1)
+    summary = run_closed_loop(replace(wet_left_curve(90.0), friction=0.7),
+                              controller=controller, keep_trace=False).summary
+    report = summary["friction_estimate"]
+    assert report["friction_share"] == pytest.approx(0.7, abs=0.01)
+    assert {change["mu_hat"] for change in report["changes"]} <= {0.70, 0.75}
+    if most_changes is None:
+        assert len(report["changes"]) > 10  # without it
+    else:
+        assert 1 <= len(report["changes"]) <= most_changes
+        assert report["mu_hat_final"] == pytest.approx(0.70)
 
 
 @pytest.mark.slow
