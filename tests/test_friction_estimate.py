@@ -4,7 +4,10 @@
 from __future__ import annotations
 
 import itertools
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -279,3 +282,26 @@ def test_a_real_time_ecu_has_every_planner_the_estimate_can_ask_for_before_its_r
         estimator = _estimator()
         _feed(estimator, friction, (-0.15,) * 4)
         assert estimator.in_use and estimator.mu_hat in values, friction
+
+
+ASSUMPTION_EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / \
+    "friction_estimate_assumption.py"
+
+
+@pytest.mark.slow
+def test_the_assumption_example_runs_with_a_wrong_tyre_shape_and_names_bad_input():
+    """examples/friction_estimate_assumption.py (docs/controller.md): with the ECU's tyre
+    stiffness 20 % low the dry road reads a little above its friction, so the estimate stays
+    out of use; a case it does not know is named."""
+    done = subprocess.run([sys.executable, str(ASSUMPTION_EXAMPLE), "--shapes", "bx x0.8",
+                           "--noise", "--cases", "dry straight"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    header, line = done.stdout.strip().splitlines()
+    assert header.split()[:3] == ["case", "share", "mu_hat"]
+    fields = line.split()
+    assert fields[:5] == ["shape", "bx", "x0.8", "dry", "straight"]
+    assert 1.0 < float(fields[5]) < 1.06 and fields[6] == "1.07" and fields[7] == "0"
+    bad = subprocess.run([sys.executable, str(ASSUMPTION_EXAMPLE), "--cases", "wet 9"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "--cases: 'wet 9': expected one of" in bad.stderr
