@@ -94,9 +94,9 @@ class FrictionEstimateParams:
     rise_hysteresis: float = 0.025
     """Once in use, mu_hat goes back up a step only where the estimate is this much above it
     (it goes down as soon as it is below). Without it a road whose estimate sits on a step
-    (0.7 of the dry road's friction: 1.07 x 0.7 = 0.749) switches planners every
-    few samples: with wheel speeds 0.1 rad/s noisy, 0.70 and 0.75 alternated 318 times in one
-    run (docs/controller.md, the friction estimate from the wheels)."""
+    (0.7 of the dry road's friction: 1.07 x 0.7 = 0.749) switches planners every few samples:
+    with wheel speeds 0.1 rad/s noisy, 0.70 and 0.75 alternated 318 times in one run
+    (docs/controller.md, the friction estimate from the wheels)."""
     min_mu_hat: float = 0.2
     """The estimate never goes below this."""
     min_speed_mps: float = 5.0
@@ -124,15 +124,15 @@ class FrictionEstimateParams:
         if not 0.0 < self.lower_below <= 1.0:
             raise ValueError(f"friction estimate: lower_below {self.lower_below!r}: expected "
                              f"within (0, 1]")
-        if not 0.0 <= self.rise_hysteresis < self.step:
-            raise ValueError(f"friction estimate: rise_hysteresis {self.rise_hysteresis!r}: "
-                             f"expected within [0, step {self.step!r})")
         if not (self.hold_s >= 0.0 and self.step > 0.0 and self.min_mu_hat > 0.0
                 and self.dry_mu_hat > 0.0 and self.wheel_inertia_kgm2 >= 0.0
                 and self.min_force_per_load > 0.0 and self.min_samples >= 1):
             raise ValueError("friction estimate: expected hold_s >= 0, step, min_mu_hat, "
                              "dry_mu_hat and min_force_per_load > 0, wheel_inertia_kgm2 >= 0, "
                              "min_samples >= 1")
+        if not 0.0 <= self.rise_hysteresis < self.step:
+            raise ValueError(f"friction estimate: rise_hysteresis {self.rise_hysteresis!r}: "
+                             f"expected within [0, step {self.step!r})")
 
 
 @dataclass(frozen=True)
