@@ -723,10 +723,13 @@ def test_the_friction_estimate_reaches_every_run_with_the_wheel_slip_limit():
     summary = {"min_obstacle_clearance_m": 0.3, "max_abs_e_m": 1.5, "collision": False,
                "off_road": False, "final_speed_kmh": 3.0, "sim_time_s": 2.0,
                "end_reason": "stopped", "plans": {"count": 9},
-               "friction_estimate": {"mu_hat_final": 0.55}}
-    assert outcome(estimating[0], summary)["mu_hat_final"] == 0.55
+               "friction_estimate": {"mu_hat_final": 0.55, "changes": [
+                   {"time_s": 0.05, "s_m": 1.2, "friction_share": 0.52, "mu_hat": 0.55}] * 3}}
+    row = outcome(estimating[0], summary)
+    assert row["mu_hat_final"] == 0.55 and row["mu_hat_changes"] == 3
     del summary["friction_estimate"]
-    assert outcome(plain[0], summary)["mu_hat_final"] is None
+    row = outcome(plain[0], summary)
+    assert row["mu_hat_final"] is None and row["mu_hat_changes"] is None
     with pytest.raises(SweepSpecError, match=r"run.friction_estimate: expected true or false"):
         parse_spec({"base": "straight", "run": {"friction_estimate": "on"}})
 

@@ -38,6 +38,7 @@ OUTCOME_FIELDS: dict[str, pa.DataType] = {
     "plans_count": pa.int64(),
     "plans_failed": pa.int64(),
     "mu_hat_final": pa.float64(),
+    "mu_hat_changes": pa.int64(),
     "runaway": pa.bool_(),
     "sim_time_s": pa.float64(),
     "safe": pa.bool_(),

@@ -270,10 +270,11 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
                     "off_road": None, "final_speed_kmh": None, "max_past_road_edge_m": None,
                     "off_road_distance_m": None, "off_road_time_s": None,
                     "end_reason": None, "plans_count": None, "plans_failed": None,
-                    "mu_hat_final": None, "plans_missed": None, "runaway": None, "sim_time_s": None, "safe": False,
-                    "error": error})
+                    "mu_hat_final": None, "mu_hat_changes": None, "plans_missed": None,
+                    "runaway": None, "sim_time_s": None, "safe": False, "error": error})
         return row
     plans = summary.get("plans", {})
+    estimate = summary.get("friction_estimate") or {}
     reached = summary.get("reached_obstacle")
     if reached is None:  # an older summary: the speed alone tells
         reached = summary.get("v_at_obstacle_kmh") is not None
@@ -299,8 +300,10 @@ def outcome(case: Case, summary: dict | None, error: str | None = None) -> dict:
         "end_reason": end_reason,
         "plans_count": int(plans.get("count", 0)),
         "plans_failed": int(plans.get("failed", 0)),
-        # the friction estimate's last mu_hat (--friction-estimate; null without it)
-        "mu_hat_final": (summary.get("friction_estimate") or {}).get("mu_hat_final"),
+        # the friction estimate's last mu_hat and how often it changed (--friction-estimate;
+        # null without it): a campaign shows an estimate that switches planners back and forth
+        "mu_hat_final": estimate.get("mu_hat_final"),
+        "mu_hat_changes": None if not estimate else len(estimate.get("changes", ())),
         "plans_missed": int(plans.get("missed", 0)),
         "runaway": bool(past_edge > RUNAWAY_PAST_EDGE_M or not stopped_or_ended),
         "sim_time_s": float(summary["sim_time_s"]),
