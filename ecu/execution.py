@@ -30,7 +30,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -199,7 +199,6 @@ def other_planner(params: PlannerParams, solver: SolverSettings) -> MotionPlanne
     ``ControllerSettings.friction_estimate``), never compiled: the JIT of a new NLP takes
     50-90 s (fatrop, measured on 2 vCPUs), far beyond a run; without it one builds in about
     1 s."""
-    from dataclasses import replace
     return MotionPlanner(params, replace(solver, jit=False))
 
 

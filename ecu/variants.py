@@ -90,6 +90,17 @@ class VariantError(ValueError):
     """An unknown controller kind or a friction estimate out of range."""
 
 
+def wheel_options(wheel_slip_limit: bool, friction_estimate: bool) -> dict:
+    """``ControllerSettings``' ``wheel_slip`` and ``friction_estimate`` for
+    ``--wheel-slip-limit`` and ``--friction-estimate`` (the sweep's ``[run]`` keys of the same
+    names): the estimate reads wheels held near their peak, so it brings the limit with it
+    (docs/controller.md, the friction estimate from the wheels)."""
+    from .friction_estimate import FrictionEstimateParams
+    from .wheel_slip import WheelSlipParams
+    return {"wheel_slip": WheelSlipParams() if wheel_slip_limit or friction_estimate else None,
+            "friction_estimate": FrictionEstimateParams() if friction_estimate else None}
+
+
 def controller_settings(kind: str = "paper", mu_hat: float | None = None,
                         base: ControllerSettings | None = None) -> ControllerSettings:
     """``base`` (default: ``ControllerSettings()``) with the controller ``kind`` and the

@@ -84,17 +84,12 @@ def _settings(case: Case):
     from dataclasses import replace
     from ecu.controller import ControllerSettings
     from ecu.planner import SolverSettings
-    from ecu.variants import controller_settings
-    from ecu.friction_estimate import FrictionEstimateParams
-    from ecu.wheel_slip import WheelSlipParams
+    from ecu.variants import controller_settings, wheel_options
     base = replace(ControllerSettings(),
                    solver=SolverSettings(backend=case.planner_backend,
                                          rescue_backend=case.planner_rescue),
                    predictive_obstacle=case.predictive_obstacle,
-                   wheel_slip=(WheelSlipParams() if case.wheel_slip_limit or
-                               case.friction_estimate else None),
-                   friction_estimate=(FrictionEstimateParams() if case.friction_estimate
-                                      else None))
+                   **wheel_options(case.wheel_slip_limit, case.friction_estimate))
     settings = controller_settings(case.controller, case.mu_hat, base)
     if case.friction_excess is not None:  # "off": every solved plan, as the paper
         settings = replace(settings, friction_excess=None if case.friction_excess == "off"

@@ -15,8 +15,6 @@ def cmd_ecu(args) -> int:
     from ecu.controller import ControllerSettings
     from ecu.node import EcuNode, EcuSettings
     from ecu.planner import MotionPlanner, SolverSettings
-    from ecu.friction_estimate import FrictionEstimateParams
-    from ecu.wheel_slip import WheelSlipParams
     from bus_tools.can.bus import open_bus
     from bus_tools.can.node_bus import NodeBus
     from bus_tools.can.faults import FaultInjector, parse_faults
@@ -25,18 +23,14 @@ def cmd_ecu(args) -> int:
     frame_log = open_frame_log(args, config)  # a bad --log is named before the planner is built
     auto = args.planner_backend == "auto"
     backend = "ipopt" if auto else args.planner_backend
-    from ecu.variants import VariantError, controller_settings
+    from ecu.variants import VariantError, controller_settings, wheel_options
     try:
         controller = controller_settings(
             args.controller, args.mu_hat,
             replace(ControllerSettings(),
                     solver=SolverSettings(backend=backend, rescue_backend=planner_rescue(args)),
                     predictive_obstacle=args.predictive_obstacle,
-                    # the estimate reads wheels held near their peak: it needs the limit
-                    wheel_slip=(WheelSlipParams() if args.wheel_slip_limit or
-                                args.friction_estimate else None),
-                    friction_estimate=(FrictionEstimateParams() if args.friction_estimate
-                                       else None)))
+                    **wheel_options(args.wheel_slip_limit, args.friction_estimate)))
     except VariantError as exc:
         raise CliError(str(exc)) from exc
     excess_given, excess = friction_excess(args)
